@@ -1,0 +1,217 @@
+"""The Blender side as an extension: registration, the manifest, and the bpy / torch split.
+
+These tests load the repository root as a package (the way Blender loads an extension) with the
+bpy module. The checks on what gets imported run in subprocesses, so that nothing this test
+session imported earlier can hide an import.
+"""
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# The name the extension package is loaded under. Blender uses "bl_ext.<repo>.clipmesh"; any
+# name other than the engine's "clipmesh" does here.
+EXT_NAME = "clipmesh_extension_under_test"
+
+# Loads the repository root as the package ``sys.argv[2]`` (argv[1] is the root), in a
+# subprocess and in this process alike.
+LOAD_EXTENSION = """
+import importlib.util, sys
+from pathlib import Path
+
+def load_extension(root, name):
+    spec = importlib.util.spec_from_file_location(
+        name, Path(root) / "__init__.py", submodule_search_locations=[str(root)]
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
+"""
+
+
+def _load_extension(root: Path, name: str):
+    namespace: dict = {}
+    exec(LOAD_EXTENSION, namespace)
+    return namespace["load_extension"](root, name)
+
+
+def _run_python(code: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", code, *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+
+
+@pytest.fixture(scope="session")
+def bpy():
+    import bpy  # a test dependency (pyproject.toml): missing it is a failure, not a skip
+
+    return bpy
+
+
+@pytest.fixture(scope="session")
+def extension(bpy):
+    module = _load_extension(ROOT, EXT_NAME)
+    yield module
+    for name in [n for n in sys.modules if n == EXT_NAME or n.startswith(EXT_NAME + ".")]:
+        del sys.modules[name]
+
+
+# The types whose properties an add-on typically extends (bpy.types.Scene.clipmesh = ...).
+EXTENDED_TYPES = ("Scene", "Object", "Mesh", "Material", "WindowManager")
+
+
+def _blender_state(bpy) -> dict:
+    """What registering may change: the names in bpy.types, the length of each handler list, and
+    the properties of the usual ID types (registered property groups do not show in bpy.types,
+    but a pointer property left behind on Scene does)."""
+    handlers = {}
+    for name in dir(bpy.app.handlers):
+        value = getattr(bpy.app.handlers, name)
+        if isinstance(value, list):
+            handlers[name] = len(value)
+    properties = {
+        name: frozenset(getattr(bpy.types, name).bl_rna.properties.keys())
+        for name in EXTENDED_TYPES
+    }
+    return {"types": frozenset(dir(bpy.types)), "handlers": handlers, "properties": properties}
+
+
+@pytest.mark.blender
+def test_entry_point_is_register_and_unregister_only(extension):
+    assert callable(extension.register)
+    assert callable(extension.unregister)
+    assert not hasattr(extension, "bl_info"), "extensions use blender_manifest.toml, not bl_info"
+    assert extension.clipmesh_addon.__name__ == EXT_NAME + ".clipmesh_addon"
+    assert extension.operators.__name__ == EXT_NAME + ".operators"
+    for package in (extension.clipmesh_addon, extension.operators):
+        assert isinstance(package.classes, tuple)
+        assert package.__doc__
+
+
+@pytest.mark.blender
+def test_register_unregister_twice_leaves_blender_as_it_was(bpy, extension):
+    before = _blender_state(bpy)
+    extension.register()
+    extension.unregister()
+    extension.register()
+    extension.unregister()
+    after = _blender_state(bpy)
+    assert after["types"] == before["types"], {
+        "added to bpy.types": sorted(after["types"] - before["types"]),
+        "removed from bpy.types": sorted(before["types"] - after["types"]),
+    }
+    assert after["handlers"] == before["handlers"]
+    assert after["properties"] == before["properties"]
+
+
+@pytest.mark.blender
+def test_registers_its_classes_and_removes_them_again(bpy, extension, monkeypatch):
+    # The tuples are empty for now; put a class in each to check that they are really used.
+    class CLIPMESH_PG_test_settings(bpy.types.PropertyGroup):
+        pass
+
+    class CLIPMESH_OT_test_noop(bpy.types.Operator):
+        bl_idname = "clipmesh.test_noop"
+        bl_label = "No-op (test)"
+
+        def execute(self, context):
+            return {"FINISHED"}
+
+    monkeypatch.setattr(extension.clipmesh_addon, "classes", (CLIPMESH_PG_test_settings,))
+    monkeypatch.setattr(extension.operators, "classes", (CLIPMESH_OT_test_noop,))
+    before = _blender_state(bpy)
+    extension.register()
+    try:
+        # Property groups do not show in bpy.types; is_registered covers both.
+        assert CLIPMESH_PG_test_settings.is_registered
+        assert CLIPMESH_OT_test_noop.is_registered
+        assert "CLIPMESH_OT_test_noop" in dir(bpy.types)
+    finally:
+        extension.unregister()
+    assert not CLIPMESH_PG_test_settings.is_registered
+    assert not CLIPMESH_OT_test_noop.is_registered
+    assert _blender_state(bpy) == before
+
+
+@pytest.mark.blender
+def test_unregister_runs_in_reverse_order(extension, monkeypatch):
+    calls = []
+    for package in ("clipmesh_addon", "operators"):
+        module = getattr(extension, package)
+        monkeypatch.setattr(module, "register", lambda p=package: calls.append(("register", p)))
+        monkeypatch.setattr(module, "unregister", lambda p=package: calls.append(("unreg", p)))
+    extension.register()
+    extension.unregister()
+    assert calls == [
+        ("register", "clipmesh_addon"),
+        ("register", "operators"),
+        ("unreg", "operators"),
+        ("unreg", "clipmesh_addon"),
+    ]
+
+
+@pytest.mark.blender
+def test_blender_side_does_not_import_torch(bpy):
+    code = LOAD_EXTENSION + (
+        "import bpy\n"
+        "ext = load_extension(sys.argv[1], sys.argv[2])\n"
+        "ext.register()\n"
+        "print('torch' in sys.modules)\n"
+        "ext.unregister()\n"
+    )
+    result = _run_python(code, str(ROOT), EXT_NAME)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines()[-1] == "False", (
+        "registering the extension imported torch\n" + result.stdout + result.stderr
+    )
+
+
+def test_engine_geometry_imports_neither_torch_nor_bpy():
+    code = (
+        "import sys\n"
+        "import clipmesh, clipmesh.geometry\n"
+        "print(sorted(m for m in ('torch', 'bpy') if m in sys.modules))\n"
+    )
+    result = _run_python(code)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().splitlines()[-1] == "[]", result.stdout + result.stderr
+
+
+def _bpy_scripts_dir() -> Path:
+    spec = importlib.util.find_spec("bpy")
+    assert spec is not None and spec.submodule_search_locations, "the bpy module is not installed"
+    scripts = sorted(Path(spec.submodule_search_locations[0]).glob("*/scripts"))
+    assert scripts, "the bpy module has no scripts directory"
+    return scripts[-1]
+
+
+@pytest.mark.blender
+def test_blender_validates_the_manifest():
+    scripts = _bpy_scripts_dir()
+    blender_ext = scripts / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
+    # Without --valid-tags the command-line tool skips the tag check; Blender's own
+    # `blender --command extension validate` uses this list.
+    tags = scripts / "modules" / "_bpy_internal" / "extensions" / "tags.py"
+    assert blender_ext.is_file(), blender_ext
+    assert tags.is_file(), tags
+    result = subprocess.run(
+        [sys.executable, str(blender_ext), "validate", "--valid-tags", str(tags), str(ROOT)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr

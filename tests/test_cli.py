@@ -1,0 +1,90 @@
+"""The command lines: `python -m clipmesh limit-surface` (checked with Blender's OBJ importer)
+and `python -m clipmesh.bench subdivision --json`."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from clipmesh.geometry import LimitSurface, triangulate_loops
+from clipmesh.io import read_obj
+
+ROOT = Path(__file__).resolve().parents[1]
+
+CUBE = ROOT / "tests" / "data" / "cube.obj"
+
+
+def run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
+
+
+@pytest.mark.blender
+def test_limit_surface_command_writes_what_blender_reads(tmp_path):
+    import bpy
+
+    source, out = CUBE, tmp_path / "cube_limit.obj"
+    result = run("-m", "clipmesh", "limit-surface", str(source), "--levels", "2", "--out", str(out))
+    assert result.returncode == 0, result.stderr
+    assert "98 limit-surface vertices, 192 triangles" in result.stderr
+
+    # What the file should hold, from the engine directly.
+    cube = read_obj(source)
+    tris = triangulate_loops(cube.loop_vertices, cube.loop_totals, cube.vertices)
+    surface = LimitSurface(tris.faces, 8, 2, dtype=torch.float64)
+    expected = surface(torch.from_numpy(cube.vertices)).numpy()
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.wm.obj_import(filepath=str(out), forward_axis="Y", up_axis="Z")
+    mesh = bpy.context.selected_objects[0].data
+    positions = np.empty(len(mesh.vertices) * 3)
+    mesh.vertices.foreach_get("co", positions)
+    assert len(mesh.vertices) == surface.n_points and len(mesh.polygons) == len(surface.faces)
+    assert np.allclose(
+        np.sort(positions.reshape(-1, 3), axis=0), np.sort(expected, axis=0), atol=1e-5
+    )
+    assert mesh.uv_layers, "the UVs were written"
+    uvs = np.empty(len(mesh.loops) * 2)
+    mesh.uv_layers[0].data.foreach_get("uv", uvs)
+    assert uvs.min() >= 0.0 and uvs.max() <= 1.0 and len(np.unique(uvs.round(6))) > 4
+
+
+def test_limit_surface_command_reports_bad_meshes(tmp_path):
+    bad = tmp_path / "bad.obj"
+    bad.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nv 1 1 1\nf 1 2 3\nf 2 1 4\nf 1 2 5\n")
+    result = run("-m", "clipmesh", "limit-surface", str(bad), "--out", str(tmp_path / "x.obj"))
+    assert result.returncode == 2
+    assert "edge (0, 1) is shared by 3 faces" in result.stderr
+    assert "Traceback" not in result.stderr
+    missing = run("-m", "clipmesh", "limit-surface", str(tmp_path / "none.obj"), "--out", "x.obj")
+    assert missing.returncode == 2 and "No such file" in missing.stderr
+    assert not (tmp_path / "x.obj").exists()
+
+
+def test_read_obj_handles_negative_indices_and_reports_lines(tmp_path):
+    path = tmp_path / "m.obj"
+    path.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf -3 -2 -1\n")
+    mesh = read_obj(path)
+    assert mesh.loop_vertices.tolist() == [0, 1, 2] and mesh.uvs is None
+    path.write_text("v 0 0 0\nv 1 0 0\nf 1 2 7\n")
+    with pytest.raises(ValueError, match=r"m.obj:3: index 7 is out of range"):
+        read_obj(path)
+
+
+def test_subdivision_benchmark_prints_its_json_schema():
+    result = run("-m", "clipmesh.bench", "subdivision", "--json", "--repeats", "3",
+                 "--large-segments", "40")  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    cases = [(r["case"], r["level"]) for r in report["results"]]
+    assert cases == [("sphere600", k) for k in range(4)] + [("mesh50k", 1)]
+    for row in report["results"]:
+        assert {"case", "level", "vertices", "build_s", "apply_ms"} <= row.keys()
+        assert row["build_s"] > 0 and row["apply_ms"] > 0
+    assert report["results"][0]["vertices"] == 610
+    assert report["threads"] == 1
