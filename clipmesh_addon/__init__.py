@@ -5,17 +5,15 @@ arrays, and the worker session: the child process that runs the engine (``clipme
 ``bpy.app.timers`` callback that applies its updates to the scene.
 """
 
-import bpy
+from .registration import register_classes, unregister_classes
 
 # The bpy classes this package owns, registered in this order and unregistered in reverse.
 classes = ()
 
 
 def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
+    register_classes(classes)
 
 
 def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+    unregister_classes(classes)

@@ -5,17 +5,15 @@ operators drive the worker session in ``clipmesh_addon``; the heavy work runs in
 process.
 """
 
-import bpy
+from ..clipmesh_addon.registration import register_classes, unregister_classes
 
 # The bpy classes this package owns, registered in this order and unregistered in reverse.
 classes = ()
 
 
 def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
+    register_classes(classes)
 
 
 def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+    unregister_classes(classes)
