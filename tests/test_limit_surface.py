@@ -10,6 +10,7 @@ import igl
 import numpy as np
 import pytest
 import torch
+from devices import available_devices
 from meshes import bbox_diagonal, bipyramid, boundary_fan, height, perturbed
 
 from clipmesh.geometry import LimitSurface, grid, icosahedron, loop_subdivide, uv_sphere
@@ -143,15 +144,7 @@ def test_kernels_and_batches_agree():
     assert surface.normals(batch).shape == (3, surface.n_points, 3)
 
 
-def _devices():
-    yield "cpu"
-    if torch.cuda.is_available():
-        yield "cuda"
-    if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
-        yield "mps"
-
-
-@pytest.mark.parametrize("device", list(_devices()))
+@pytest.mark.parametrize("device", available_devices())
 def test_runs_on_every_available_device(device):
     mesh = uv_sphere(12, 8)
     surface = LimitSurface(mesh.faces, len(mesh.vertices), 1).to(device)

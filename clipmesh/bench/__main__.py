@@ -17,7 +17,26 @@ def main(argv: list[str] | None = None) -> int:
     subdivision.add_argument(
         "--large-segments", type=int, default=250, help="size of the large case (250: ~50k verts)"
     )
+    raster = sub.add_parser("raster", help="renderer forward/backward time, peak memory")
+    raster.add_argument("--json", action="store_true", help="print one JSON object")
+    raster.add_argument("--views", type=int, default=25)
+    raster.add_argument("--res", type=int, default=512, help="render resolution")
+    raster.add_argument("--level", type=int, default=2, help="limit-surface level (2: 19k faces)")
+    raster.add_argument("--map-res", type=int, default=512, help="albedo and normal map size")
+    raster.add_argument("--vs-clip", metavar="MODEL", help="also time this open_clip encoder")
+    raster.add_argument("--clip-res", type=int, default=224)
+    raster.add_argument("--repeats", type=int, default=3)
+    raster.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
+
+    if args.name == "raster":
+        from . import raster as bench_raster
+
+        result = bench_raster.run(args.views, args.res, args.level, args.map_res, args.vs_clip,
+                                  args.clip_res, args.repeats, args.device)  # fmt: skip
+        json.dump(result, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
 
     from . import subdivision as bench
 

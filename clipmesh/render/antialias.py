@@ -1,0 +1,143 @@
+"""Analytic antialiasing of silhouette edges, which gives silhouettes their gradients.
+
+The method of nvdiffrast (Laine et al. 2020, section 3.3): where two neighbouring pixels see
+different triangles and a silhouette edge of the front one passes between their centres, the
+pixel on the far side of the midpoint is blended toward the other by how far the edge reaches
+past the midpoint. The blend weight is a function of the edge's projected vertices, so the
+loss reaches vertex positions at visibility boundaries, where rasterization alone has no
+gradient. Edges are handled by the pixel pairs across them: horizontal pairs for edges that run
+more vertically, vertical pairs for the others, so that each edge is counted once.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .raster import Fragments, _screen, pixel_coordinates
+
+__all__ = ["antialias", "edge_neighbours"]
+
+
+def edge_neighbours(tris: torch.Tensor) -> torch.Tensor:
+    """[F,3] int64: the triangle across edge k (corner k to k+1) of each triangle, or -1 where
+    the edge is open or shared by more than two triangles (then it always counts as a
+    silhouette). Compute once per mesh and pass to :func:`antialias`."""
+    tris = tris.to(torch.int64)
+    n_faces = tris.shape[0]
+    a, b = tris, tris.roll(-1, dims=1)
+    n = int(tris.max()) + 1 if tris.numel() else 1
+    key = (torch.minimum(a, b) * n + torch.maximum(a, b)).reshape(-1)
+    _, edge, counts = torch.unique(key, return_inverse=True, return_counts=True)
+    # For an edge with exactly two half-edges, the other one is (sum of both) - this one.
+    half_edge = torch.arange(len(key), device=tris.device)
+    total = torch.zeros_like(counts).scatter_add_(0, edge, half_edge)
+    other_face = torch.div(total[edge] - half_edge, 3, rounding_mode="floor")
+    return torch.where(counts[edge] == 2, other_face, -1).reshape(n_faces, 3)
+
+
+def antialias(
+    color: torch.Tensor,
+    frags: Fragments,
+    clip_pos: torch.Tensor,
+    tris: torch.Tensor,
+    neighbours: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Antialias the silhouettes of an image rendered from ``frags`` (the nearest layer).
+
+    Args:
+        color: [B,H,W,C] shaded image, background included.
+        frags: the fragments the image was shaded from.
+        clip_pos: [B,V,4] (or [V,4]) clip positions used to rasterize ``frags``.
+        tris: [F,3] the triangles rasterized.
+        neighbours: ``edge_neighbours(tris)``, computed here when not given.
+
+    Returns:
+        [B,H,W,C], differentiable in ``color`` and in ``clip_pos``.
+    """
+    if clip_pos.dim() == 2:
+        clip_pos = clip_pos[None].expand(frags.shape[0], -1, -1)
+    n_views, height, width = frags.shape
+    if tuple(color.shape[:3]) != frags.shape:
+        raise ValueError(f"color is {tuple(color.shape)}, fragments are {frags.shape}")
+    tris = tris.to(device=color.device, dtype=torch.int64)
+    if neighbours is None:
+        neighbours = edge_neighbours(tris)
+    neighbours = neighbours.to(color.device)
+
+    screen = _screen(clip_pos, height, width)  # [B,V,3], differentiable
+    with torch.no_grad():
+        tri_img = torch.full(
+            (n_views * height * width,), -1, dtype=torch.int64, device=color.device
+        ).index_copy_(0, frags.pixel, frags.triangle)
+        depth_img = torch.full(
+            (n_views * height * width,), float("inf"), device=color.device, dtype=frags.depth.dtype
+        ).index_copy_(0, frags.pixel, frags.depth.detach())
+        corner = screen.detach()[:, tris]  # [B,F,3,3]
+        e1, e2 = (
+            corner[:, :, 1, :2] - corner[:, :, 0, :2],
+            corner[:, :, 2, :2] - corner[:, :, 0, :2],
+        )
+        facing = torch.sign(e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0])  # [B,F]
+    flat = color.reshape(-1, color.shape[-1])
+    deltas, targets = [], []
+    _, row, col = pixel_coordinates(frags.pixel, height, width)
+    for horizontal in (True, False):
+        # Only pairs with a covered pixel can straddle a silhouette: list them from the
+        # fragments (each pair named by its first pixel) instead of scanning the image.
+        step = 1 if horizontal else width
+        along, size = (col, width) if horizontal else (row, height)
+        first = torch.cat([frags.pixel[along < size - 1], frags.pixel[along > 0] - step])
+        p = torch.unique(first)
+        q = p + step
+        differ = tri_img[p] != tri_img[q]
+        p, q = p[differ], q[differ]
+        for s, o in ((p, q), (q, p)):
+            delta, target = _blend(s, o, flat, tri_img, depth_img, screen, tris, neighbours,
+                                   facing, horizontal, height, width)  # fmt: skip
+            deltas.append(delta)
+            targets.append(target)
+    return flat.index_add(0, torch.cat(targets), torch.cat(deltas)).view_as(color)
+
+
+def _blend(s, o, flat, tri_img, depth_img, screen, tris, neighbours, facing, horizontal,
+           height, width):  # fmt: skip
+    """Blend deltas for pixel pairs (s, o) where s's triangle may have a silhouette edge
+    between the two centres. Returns (delta [n,C], pixel [n]) for the pairs that have one."""
+    tri = tri_img[s]
+    front = (tri >= 0) & (depth_img[s] < depth_img[o])
+    s, o, tri = s[front], o[front], tri[front]
+    view, sy, sx = (c.to(screen.dtype) for c in pixel_coordinates(s, height, width))
+    view = view.long()
+    _, oy, ox = (c.to(screen.dtype) for c in pixel_coordinates(o, height, width))
+    verts = tris[tri]  # [n,3]
+    pos = screen[view[:, None], verts][..., :2]  # [n,3 corners,2], differentiable
+    a, b = pos, pos.roll(-1, dims=1)  # edge k: corner k -> k+1
+    orient = facing[view, tri][:, None]
+
+    def edge_at(x, y):
+        return orient * ((b[..., 0] - a[..., 0]) * (y[:, None] - a[..., 1])
+                         - (b[..., 1] - a[..., 1]) * (x[:, None] - a[..., 0]))  # fmt: skip
+
+    es, eo = edge_at(sx, sy), edge_at(ox, oy)  # [n,3], positive inside
+    with torch.no_grad():
+        across = neighbours[tri]  # [n,3]
+        other_facing = facing[view[:, None], across.clamp_min(0)]
+        silhouette = (across < 0) | (other_facing != orient)
+        d = (b - a).detach()
+        steep = d[..., 0].abs() <= d[..., 1].abs()
+        handled = steep if horizontal else ~steep
+        crosses = (es.detach() >= 0) & (eo.detach() < 0) & silhouette & handled
+        t_all = es.detach() / (es.detach() - eo.detach()).where(crosses, torch.ones_like(es))
+        t_all = torch.where(crosses, t_all, torch.full_like(t_all, 2.0))
+        k = t_all.argmin(dim=1)
+        found = crosses.gather(1, k[:, None]).squeeze(1)
+    es, eo, k = es[found], eo[found], k[found]
+    s, o = s[found], o[found]
+    e_s, e_o = es.gather(1, k[:, None]).squeeze(1), eo.gather(1, k[:, None]).squeeze(1)
+    t = e_s / (e_s - e_o)  # where the edge crosses, from s (0) toward o (1)
+    # The edge before the midpoint uncovers part of s; beyond it, it covers part of o.
+    near = t < 0.5
+    target = torch.where(near, s, o)
+    source = torch.where(near, o, s)
+    weight = torch.where(near, 0.5 - t, t - 0.5)[:, None]
+    return (flat[source] - flat[target]) * weight, target

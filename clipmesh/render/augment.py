@@ -1,0 +1,227 @@
+"""Image-space augmentations of the paper (shared/DESIGN.md, "Augmentations").
+
+Random backgrounds behind each view, the over-operator, antialiased downsampling of the 512^2
+renders to CLIP's input size, and the Gaussian blur of the texture maps. Images are
+channels-last ``[B,H,W,C]`` floats, row 0 at the top (docs/RENDERING.md); everything is batched
+(no Python loop over views) and differentiable where an input requires grad.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+
+__all__ = [
+    "BACKGROUND_KINDS",
+    "composite",
+    "downsample",
+    "gaussian_blur",
+    "gaussian_kernel",
+    "random_backgrounds",
+]
+
+BACKGROUND_KINDS = ("noise", "checkerboard", "solid")
+
+
+def _blurred_noise(
+    n: int,
+    height: int,
+    width: int,
+    sigma_px: torch.Tensor,
+    generator: torch.Generator,
+    contrast: float,
+) -> torch.Tensor:
+    """[n,H,W,3] Gaussian white noise blurred by a Gaussian of std ``sigma_px`` [n] pixels.
+
+    The blur is a product in the Fourier domain: exact for any sigma at the same cost (a
+    spatial kernel for sigma ~ 15 px would need ~90 taps), and its circular boundary is no
+    artefact for noise, which is stationary: the result is simply a periodic noise texture.
+    Blurring shrinks the noise's amplitude by a sigma-dependent factor, so each view is
+    rescaled to a standard deviation of ``contrast`` around grey 0.5 (then clamped to [0, 1]):
+    every blur keeps a visible pattern.
+    """
+    device = generator.device
+    noise = torch.randn(n, 3, height, width, generator=generator, device=device)
+    fy = torch.fft.fftfreq(height, device=device)  # cycles per pixel
+    fx = torch.fft.rfftfreq(width, device=device)
+    freq2 = fy[:, None] ** 2 + fx[None, :] ** 2  # [H, W//2+1]
+    # The Fourier transform of a unit-area Gaussian of std s is exp(-2 pi^2 s^2 f^2).
+    gain = torch.exp(-2 * math.pi**2 * sigma_px.to(device)[:, None, None, None] ** 2 * freq2)
+    blurred = torch.fft.irfft2(torch.fft.rfft2(noise) * gain, s=(height, width))
+    blurred = blurred - blurred.mean(dim=(1, 2, 3), keepdim=True)
+    std = blurred.std(dim=(1, 2, 3), keepdim=True).clamp_min(1e-12)
+    images = (0.5 + contrast * blurred / std).clamp(0.0, 1.0)
+    return images.permute(0, 2, 3, 1)
+
+
+def random_backgrounds(
+    n: int,
+    height: int,
+    width: int,
+    generator: torch.Generator,
+    kinds: Sequence[str] = BACKGROUND_KINDS,
+    *,
+    noise_sigma: tuple[float, float] = (0.002, 0.03),
+    noise_contrast: float = 0.25,
+    checker_cells: tuple[float, float] = (4.0, 16.0),
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """One random background per view (DESIGN.md; after Dream Fields): [B,H,W,3] in [0, 1].
+
+    Each view draws its kind uniformly from ``kinds``:
+
+    - ``"noise"``: white Gaussian noise per channel, blurred by a Gaussian whose std is
+      log-uniform in ``noise_sigma`` (fractions of the shorter image side: 1 to 15 px at
+      512^2, i.e. 0.45 to 7 px after downsampling to CLIP's 224^2), rescaled to a std of
+      ``noise_contrast`` around 0.5 and clamped to [0, 1] (see ``_blurred_noise``).
+    - ``"checkerboard"``: two uniform random colours, square cells with a cell count along the
+      shorter side uniform in ``checker_cells`` (any real, so cells are not whole pixels),
+      at a random phase.
+    - ``"solid"``: one uniform random colour.
+
+    Args:
+        n, height, width: B, H, W.
+        generator: all randomness (drawn on its device, then moved to ``device``). The draws
+            for the kinds, the checkerboards and the colours do not depend on which kinds
+            came out; the noise is drawn for the noise views only.
+        kinds: a non-empty subset of ``BACKGROUND_KINDS``, each equally likely.
+
+    Returns:
+        [B,H,W,3] tensor of ``dtype`` on ``device``, not requiring grad.
+    """
+    kinds = tuple(kinds)
+    unknown = set(kinds) - set(BACKGROUND_KINDS)
+    if not kinds or unknown:
+        raise ValueError(f"kinds must be a non-empty subset of {BACKGROUND_KINDS}, got {kinds}")
+    gen_device = generator.device
+    choice = torch.randint(len(kinds), (n,), generator=generator, device=gen_device)
+    kind = torch.tensor([BACKGROUND_KINDS.index(k) for k in kinds], device=gen_device)[choice]
+    # Per view: colour A (3), colour B (3), cell count, phase x, phase y, noise sigma.
+    u = torch.rand(n, 10, generator=generator, device=gen_device)
+    colour_a, colour_b = u[:, 0:3], u[:, 3:6]
+
+    # Checkerboard (and solid colour, which is a checkerboard of one colour) for every view:
+    # cheap, and it keeps the view's parameters independent of the other views' kinds.
+    short = min(height, width)
+    cells = checker_cells[0] + (checker_cells[1] - checker_cells[0]) * u[:, 6]
+    cell_px = short / cells  # [n]
+    rows = torch.arange(height, device=gen_device, dtype=torch.float32) + 0.5
+    cols = torch.arange(width, device=gen_device, dtype=torch.float32) + 0.5
+    ri = torch.floor(rows[None, :] / cell_px[:, None] + u[:, 7:8])  # [n, H]
+    ci = torch.floor(cols[None, :] / cell_px[:, None] + u[:, 8:9])  # [n, W]
+    parity = torch.remainder(ri[:, :, None] + ci[:, None, :], 2.0)[..., None]  # [n, H, W, 1]
+    second = (kind == BACKGROUND_KINDS.index("checkerboard"))[:, None, None, None]
+    out = torch.where(second & (parity > 0.5), colour_b[:, None, None], colour_a[:, None, None])
+
+    noise_views = (kind == BACKGROUND_KINDS.index("noise")).nonzero().squeeze(1)
+    if len(noise_views):
+        lo, hi = (math.log(s * short) for s in noise_sigma)
+        sigma_px = torch.exp(lo + (hi - lo) * u[noise_views, 9])
+        noise = _blurred_noise(len(noise_views), height, width, sigma_px, generator, noise_contrast)
+        out = out.index_copy(0, noise_views, noise.to(out.dtype))
+    return out.to(dtype=dtype, device=device)
+
+
+def composite(rgb: torch.Tensor, alpha: torch.Tensor, background: torch.Tensor) -> torch.Tensor:
+    """The over-operator with straight (not premultiplied) colour: ``rgb a + bg (1 - a)``.
+
+    Args:
+        rgb: [B,H,W,3] foreground colour, not multiplied by alpha.
+        alpha: [B,H,W,1] coverage / opacity in [0, 1].
+        background: [B,H,W,3], or anything broadcastable ([3], [B,1,1,3]).
+
+    Returns:
+        [B,H,W,3]; exactly ``rgb`` where alpha is 1 and exactly ``background`` where it is 0
+        (so a lerp written as bg + a (rgb - bg), which rounds at a = 1, is not used).
+        Differentiable in all three.
+    """
+    return rgb * alpha + background * (1.0 - alpha)
+
+
+def downsample(
+    images: torch.Tensor, size: int | tuple[int, int], mode: str = "bicubic"
+) -> torch.Tensor:
+    """Antialiased resize of [B,H,W,C] images to [B,size,size,C] (DESIGN.md: "Lanczos-like").
+
+    ``torch.nn.functional.interpolate`` with ``antialias=True``: when shrinking, the kernel is
+    stretched by the scale factor (a proper low-pass filter, as PIL's ``Image.resize``, which it
+    matches), not point-sampled. ``"bicubic"`` (Keys, a = -0.5, negative lobes like Lanczos, so
+    values may overshoot [0, 1] slightly at sharp edges) is the default, being the closer of the
+    two to the reference's Lanczos2 (both have a support of 2 output pixels); ``"bilinear"``
+    (a triangle filter, blurrier) is faster. On CPU (2 shared cores, torch 2.14.1), 25 x 512^2
+    x 3 -> 224^2, median forward + backward: bicubic 1.3-1.5x bilinear (e.g. 138 + 361 ms
+    against 113 + 272 ms); the backward pass dominates both.
+
+    The channels-first view is a permute of the channels-last input, which is exactly a
+    channels_last-strided NCHW tensor: no copy is made, the kernel runs in that layout and its
+    channels_last output, permuted back, is a contiguous [B,size,size,C] tensor.
+    Differentiable.
+
+    Args:
+        images: [B,H,W,C].
+        size: output side (square) or (height, width).
+        mode: "bicubic" or "bilinear".
+    """
+    if mode not in ("bicubic", "bilinear"):
+        raise ValueError(f"mode must be 'bicubic' or 'bilinear', got {mode!r}")
+    out_size = (size, size) if isinstance(size, int) else tuple(size)
+    channels_first = images.permute(0, 3, 1, 2)
+    resized = F.interpolate(
+        channels_first, size=out_size, mode=mode, align_corners=False, antialias=True
+    )
+    return resized.permute(0, 2, 3, 1)
+
+
+def gaussian_kernel(
+    kernel: int, sigma: float, dtype: torch.dtype = torch.float32, device=None
+) -> torch.Tensor:
+    """[kernel] normalized 1D Gaussian taps at integer offsets -(k-1)/2 .. (k-1)/2.
+
+    The same taps as torchvision's ``gaussian_blur`` (and so the reference implementation's
+    ``GaussianBlur(5, sigma=3)``). With k = 5 and sigma = 3 the kernel is nearly a box:
+    [0.178, 0.210, 0.222, 0.210, 0.178].
+    """
+    if kernel < 1 or kernel % 2 == 0:
+        raise ValueError(f"kernel must be odd and positive, got {kernel}")
+    x = torch.arange(kernel, dtype=torch.float64) - (kernel - 1) / 2
+    taps = torch.exp(-0.5 * (x / sigma) ** 2)
+    return (taps / taps.sum()).to(dtype=dtype, device=device)
+
+
+def gaussian_blur(
+    tex: torch.Tensor, kernel: int = 5, sigma: float = 3.0, padding: str = "reflect"
+) -> torch.Tensor:
+    """Separable Gaussian blur of texture maps (DESIGN.md: kernel 5, sigma 3).
+
+    Args:
+        tex: [H,W,C] or [B,H,W,C] (channels last, any C: RGBA, normals).
+        kernel: odd tap count; sigma: std in texels.
+        padding: "reflect" (default: mirror about the edge texel, as torchvision's
+            gaussian_blur, which the reference implementation used) or "replicate" (repeat
+            the edge texel, as a clamp-to-edge sampler sees the texture). Both keep a constant
+            map constant; neither mixes opposite edges (UV charts need not wrap). Reflect needs
+            H, W > kernel // 2.
+
+    Returns:
+        Same shape and dtype as ``tex``; differentiable. Two depthwise 1D convolutions
+        (2k instead of k^2 multiply-adds per texel).
+    """
+    if padding not in ("reflect", "replicate"):
+        raise ValueError(f"padding must be 'reflect' or 'replicate', got {padding!r}")
+    unbatched = tex.dim() == 3
+    x = tex.unsqueeze(0) if unbatched else tex
+    _, h, w, c = x.shape
+    half = kernel // 2
+    if padding == "reflect" and (h <= half or w <= half):
+        raise ValueError(f"reflect padding of {half} needs a texture larger than {h}x{w}")
+    taps = gaussian_kernel(kernel, sigma, x.dtype, x.device)
+    x = x.permute(0, 3, 1, 2)  # NCHW view of the channels-last data
+    x = F.pad(x, (half, half, half, half), mode=padding)
+    x = F.conv2d(x, taps.view(1, 1, 1, kernel).expand(c, 1, 1, kernel), groups=c)  # along W
+    x = F.conv2d(x, taps.view(1, 1, kernel, 1).expand(c, 1, kernel, 1), groups=c)  # along H
+    out = x.permute(0, 2, 3, 1)
+    return out[0] if unbatched else out

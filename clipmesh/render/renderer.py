@@ -1,0 +1,180 @@
+"""The paper's renderer: the four primitives and the shading, composed for a batch of views.
+
+Per view: project, peel the nearest ``layers`` surfaces, look up the albedo (RGBA) and the
+tangent-space normal map at each fragment, shade it (diffuse point light plus ambient, or
+emission only), composite the layers front to back through the albedo's alpha over the view's
+background, and antialias the silhouettes of the nearest layer. All the per-pixel work runs on
+the compact fragment lists; images are assembled once per layer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from .antialias import antialias, edge_neighbours
+from .camera import Cameras, apply_image_offsets, transform
+from .raster import Fragments, depth_peel, interpolate, interpolate_derivatives
+from .shading import composite_layers, diffuse, perturb_normals, vertex_tangents
+from .texture import build_mipmaps, texture
+
+__all__ = ["RenderMesh", "Rendered", "render"]
+
+#: The colour of untextured views (the paper renders half of each early batch flat grey).
+UNTEXTURED_GREY = 0.5
+
+
+@dataclass
+class RenderMesh:
+    """A triangle mesh with its maps, as the renderer takes it.
+
+    Attributes:
+        positions: [V,3] world-space vertex positions (differentiable).
+        normals: [V,3] vertex normals, e.g. the exact limit normals (any length > 0).
+        tris: [F,3] int64 triangles, counter-clockwise from outside.
+        uvs: [T,2] UV points; uv_faces: [F,3] their index per face corner.
+        albedo: [H,W,4] RGBA texture, straight (not premultiplied) alpha, row 0 at the top.
+        normal_map: [h,w,3] tangent-space normal map stored as (n + 1) / 2, or None.
+        neighbours: [F,3] ``edge_neighbours(tris)``; computed on first use when None.
+    """
+
+    positions: Tensor
+    normals: Tensor
+    tris: Tensor
+    uvs: Tensor
+    uv_faces: Tensor
+    albedo: Tensor
+    normal_map: Tensor | None = None
+    neighbours: Tensor | None = None
+
+
+@dataclass
+class Rendered:
+    """Images [B,H,W,3] (background included), coverage alpha [B,H,W,1] of the nearest
+    layer, and the fragments of every layer."""
+
+    image: Tensor
+    alpha: Tensor
+    layers: list[Fragments]
+
+
+def render(
+    mesh: RenderMesh,
+    cameras: Cameras,
+    resolution: int,
+    background: Tensor,
+    *,
+    light_pos: Tensor | None = None,
+    layers: int = 2,
+    textured: Tensor | None = None,
+    offsets: Tensor | None = None,
+    antialiased: bool = True,
+    boundary: str = "wrap",
+    filter: str = "linear",
+) -> Rendered:
+    """Render B views of a mesh.
+
+    Args:
+        mesh: the mesh and its maps.
+        cameras: B cameras.
+        resolution: square image size in pixels.
+        background: [B,H,W,3] (or broadcastable) colours behind the mesh.
+        light_pos: [B,3] point-light positions; None renders emission only (the albedo as
+            is), which is what the comparison with Blender uses.
+        layers: depth-peeled layers composited through the albedo's alpha.
+        textured: [B] bool, False for views rendered flat grey and opaque; None: all True.
+        offsets: [B,2] image offsets in NDC (see ``camera.apply_image_offsets``).
+        antialiased: antialias the nearest layer's silhouettes (their position gradients).
+        boundary: texture addressing, "wrap" or "clamp".
+        filter: texture filtering, "linear" (bilinear) or "linear-mipmap-linear" (trilinear,
+            with the mip level from each pixel's UV footprint).
+    """
+    n_views = len(cameras)
+    clip = transform(mesh.positions, cameras.clip_matrix)
+    if offsets is not None:
+        clip = apply_image_offsets(clip, offsets)
+    tris = mesh.tris.to(device=clip.device, dtype=torch.int64)
+    peeled = depth_peel(clip, tris, resolution, layers)
+
+    frames = None
+    if mesh.normal_map is not None and light_pos is not None:
+        frames = vertex_tangents(mesh.positions, tris, mesh.uvs, mesh.uv_faces)
+
+    # Shade each layer's fragments, then composite them on the nearest layer's pixel list
+    # (every pixel a deeper layer covers, the nearest covers too): no dense per-layer images.
+    covered = peeled[0].pixel
+    lookup = _TextureLookup(mesh, clip, tris, boundary, filter)
+    rgb_layers, alpha_layers = [], []
+    for frags in peeled:
+        rgb, alpha = _shade(mesh, frags, tris, frames, light_pos, textured, lookup)
+        if frags is not peeled[0]:
+            slot = torch.searchsorted(covered, frags.pixel)
+            rgb = rgb.new_zeros(len(covered), 3).index_copy(0, slot, rgb)
+            alpha = alpha.new_zeros(len(covered), 1).index_copy(0, slot, alpha)
+        rgb_layers.append(rgb)
+        alpha_layers.append(alpha)
+    flat_background = background.expand(n_views, resolution, resolution, 3).reshape(-1, 3)
+    colour = composite_layers(
+        torch.stack(rgb_layers), torch.stack(alpha_layers), flat_background[covered]
+    )
+    image = flat_background.index_copy(0, covered, colour).view(n_views, resolution, resolution, 3)
+    if antialiased:
+        if mesh.neighbours is None:
+            mesh.neighbours = edge_neighbours(tris)
+        image = antialias(image, peeled[0], clip, tris, mesh.neighbours)
+    coverage = peeled[0].scatter(torch.ones_like(peeled[0].depth)[:, None])
+    return Rendered(image=image, alpha=coverage, layers=peeled)
+
+
+class _TextureLookup:
+    """Samples the mesh's maps at fragments, with mip pyramids built once per render."""
+
+    def __init__(self, mesh: RenderMesh, clip: Tensor, tris: Tensor, boundary: str, filter: str):
+        self.mesh, self.clip, self.tris = mesh, clip, tris
+        self.boundary, self.filter = boundary, filter
+        self.mipmapped = filter == "linear-mipmap-linear"
+        self.pyramids: dict[str, list[Tensor]] = {}
+
+    def __call__(self, name: str, frags: Fragments, uv: Tensor) -> Tensor:
+        tex = getattr(self.mesh, name)
+        if not self.mipmapped:
+            return texture(tex, uv, filter=self.filter, boundary=self.boundary)
+        if name not in self.pyramids:
+            self.pyramids[name] = build_mipmaps(tex)
+        uv_da = interpolate_derivatives(self.mesh.uvs, frags, self.mesh.uv_faces, self.clip,
+                                        self.tris)  # fmt: skip
+        return texture(tex, uv, uv_da=uv_da, filter=self.filter, boundary=self.boundary,
+                       mip=self.pyramids[name])  # fmt: skip
+
+
+def _shade(
+    mesh: RenderMesh,
+    frags: Fragments,
+    tris: Tensor,
+    frames,
+    light_pos: Tensor | None,
+    textured: Tensor | None,
+    lookup: _TextureLookup,
+) -> tuple[Tensor, Tensor]:
+    """Colour [N,3] and alpha [N,1] of one layer's fragments."""
+    uv = interpolate(mesh.uvs, frags, mesh.uv_faces)
+    rgba = lookup("albedo", frags, uv)
+    albedo, alpha = rgba[:, :3], rgba[:, 3:4]
+    if textured is not None:
+        flat = ~textured.to(albedo.device)[frags.view][:, None]
+        albedo = torch.where(flat, torch.full_like(albedo, UNTEXTURED_GREY), albedo)
+        alpha = torch.where(flat, torch.ones_like(alpha), alpha)
+    if light_pos is None:
+        return albedo, alpha
+
+    normal = interpolate(mesh.normals, frags, tris)
+    if frames is not None:
+        tangent = interpolate(frames.tangent, frags, frames.index)
+        sign = torch.sign(interpolate(frames.sign, frags, frames.index))
+        normal = perturb_normals(normal, tangent, sign, lookup("normal_map", frags, uv))
+    else:
+        normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    position = interpolate(mesh.positions, frags, tris)
+    return diffuse(albedo, normal, position, light_pos[frags.view]), alpha
