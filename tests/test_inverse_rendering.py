@@ -13,6 +13,7 @@ from clipmesh.render.camera import Cameras, look_at, orbit_eye, perspective
 from clipmesh.render.renderer import RenderMesh, render
 
 RES = 96
+ITERATIONS = 200
 
 
 def superellipsoid(segments=40, rings=24, exponent=0.5, scale=(1.0, 0.75, 0.6)):
@@ -105,10 +106,10 @@ def test_template_sphere_recovers_a_rounded_box():
             sample_surface(target.positions, target.tris),
         )
     optimizer = torch.optim.Adam([control, texture], lr=0.01)
-    for _ in range(150):
+    for _ in range(ITERATIONS):
         optimizer.zero_grad()
         views = render(mesh_now(), train, RES, black, light_pos=lights(train)).image
-        loss = ((views - target_train) ** 2).mean() + 2.0 * laplacian()
+        loss = ((views - target_train) ** 2).mean() + 1.0 * laplacian()
         loss.backward()
         optimizer.step()
         with torch.no_grad():

@@ -66,4 +66,5 @@ def test_matches_cycles(eye, fov):
     both = ours_mask & cycles_mask
     error = ours.image[0].numpy()[both] - reference[..., :3][both]
     psnr = 10 * np.log10(1.0 / np.mean(error**2))
+    print(f"vs Cycles: silhouette IoU {iou:.4f}, PSNR {psnr:.1f} dB over {both.sum()} pixels")
     assert psnr >= 30.0, psnr
