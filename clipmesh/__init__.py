@@ -2,7 +2,18 @@
 
 This package imports nothing heavy: the Blender side may use its numpy-only modules without
 pulling in torch. Subpackages: ``geometry`` (mesh validation, Loop subdivision, the limit
-surface), ``io`` (file formats), ``bench`` (benchmarks that print JSON).
+surface), ``render`` (the differentiable renderer), ``guidance`` (CLIP), ``optim`` (the
+optimizer: ``clipmesh.generate(scene, config)``), ``io`` (file formats), ``bench``
+(benchmarks that print JSON).
 """
 
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    # clipmesh.generate(scene, config) without importing torch when the package is imported.
+    if name == "generate":
+        from .optim.loop import generate
+
+        return generate
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

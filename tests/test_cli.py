@@ -2,6 +2,7 @@
 and `python -m clipmesh.bench subdivision --json`."""
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -77,8 +78,9 @@ def test_read_obj_handles_negative_indices_and_reports_lines(tmp_path):
 
 
 def test_subdivision_benchmark_prints_its_json_schema():
-    result = run("-m", "clipmesh.bench", "subdivision", "--json", "--repeats", "3",
-                 "--large-segments", "40")  # fmt: skip
+    result = run(
+        "-m", "clipmesh.bench", "subdivision", "--json", "--repeats", "3", "--large-segments", "40"
+    )
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     cases = [(r["case"], r["level"]) for r in report["results"]]
@@ -88,3 +90,91 @@ def test_subdivision_benchmark_prints_its_json_schema():
         assert row["build_s"] > 0 and row["apply_ms"] > 0
     assert report["results"][0]["vertices"] == 610
     assert report["threads"] == 1
+
+
+def test_generate_writes_a_textured_result_and_resumes(tmp_path):
+    """The whole command in-process, with the tiny model saved as a local weights file (the
+    same loading path as real models): OBJ + MTL + PNG maps, config, preview, checkpoint."""
+    from safetensors.torch import save_file
+    from tiny_clip import TINY_MODEL_NAME, make_tiny_clip
+
+    from clipmesh.__main__ import main
+
+    model, _ = make_tiny_clip(seed=0)
+    weights = tmp_path / "tiny.safetensors"
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(weights))
+    out = tmp_path / "run"
+    args = [
+        "generate",
+        "--prompt",
+        "a red cube",
+        "--preset",
+        "draft",
+        "--out",
+        str(out),
+        "--clip",
+        f"{TINY_MODEL_NAME}:{weights}",
+        "--iterations",
+        "4",
+        "--batch",
+        "2",
+        "--render-res",
+        "32",
+        "--texture-res",
+        "16",
+        "--device",
+        "cpu",
+        "--checkpoint-every",
+        "2",
+    ]
+    assert main(args) == 0
+    for name in (
+        "sphere.obj",
+        "sphere.mtl",
+        "sphere_albedo.png",
+        "sphere_normal.png",
+        "config.json",
+        "run.json",
+        "preview.png",
+        "checkpoint.pt",
+    ):
+        assert (out / name).is_file(), name
+    config = json.loads((out / "config.json").read_text())
+    assert config["prompt"] == "a red cube" and config["iterations"] == 4
+    first = (out / "sphere.obj").read_text()
+    assert first.count("\nv ") == 610 and "mtllib sphere.mtl" in first
+    # Resuming a finished run changes nothing.
+    assert main(["generate", "--resume", str(out)]) == 0
+    assert (out / "sphere.obj").read_text() == first
+
+
+def test_generate_without_the_weights_says_what_to_fetch_once(tmp_path):
+    env = {
+        **os.environ,
+        "HF_HUB_OFFLINE": "1",
+        "HF_HOME": str(tmp_path / "hf"),
+        "HF_HUB_CACHE": str(tmp_path / "hf" / "hub"),
+    }
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "clipmesh",
+            "generate",
+            "--prompt",
+            "a chair",
+            "--preset",
+            "draft",
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.count("Cannot load CLIP model 'ViT-B-32'") == 1, result.stderr
+    assert "timm/vit_base_patch32_clip_224.openai" in result.stderr
+    assert "Traceback" not in result.stderr and "Retry" not in result.stderr

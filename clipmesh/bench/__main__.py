@@ -27,8 +27,21 @@ def main(argv: list[str] | None = None) -> int:
     raster.add_argument("--clip-res", type=int, default=224)
     raster.add_argument("--repeats", type=int, default=3)
     raster.add_argument("--device", default="cpu")
+    iteration = sub.add_parser("iteration", help="one optimizer iteration against CLIP alone")
+    iteration.add_argument("--json", action="store_true", help="print one JSON object")
+    iteration.add_argument("--preset", default="draft")
+    iteration.add_argument("--iterations", type=int, default=6)
+    iteration.add_argument("--clip", default="ViT-B-32", help="open_clip model (random weights)")
+    iteration.add_argument("--device", default="auto")
     args = parser.parse_args(argv)
 
+    if args.name == "iteration":
+        from . import iteration as bench_iteration
+
+        result = bench_iteration.run(args.preset, args.iterations, args.clip, args.device)
+        json.dump(result, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
     if args.name == "raster":
         from . import raster as bench_raster
 

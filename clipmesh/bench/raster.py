@@ -44,8 +44,14 @@ def run(
     dev = torch.device(device)
     generator = torch.Generator().manual_seed(seed)
     sphere = uv_sphere()
-    surface = LimitSurface(sphere.faces, len(sphere.vertices), level, uvs=sphere.uvs,
-                           uv_faces=sphere.uv_faces, device=dev)  # fmt: skip
+    surface = LimitSurface(
+        sphere.faces,
+        len(sphere.vertices),
+        level,
+        uvs=sphere.uvs,
+        uv_faces=sphere.uv_faces,
+        device=dev,
+    )
     control = torch.tensor(sphere.vertices, dtype=torch.float32, device=dev, requires_grad=True)
     albedo = torch.rand(map_res, map_res, 4, generator=generator).to(dev).requires_grad_(True)
     normal_map = torch.rand(map_res, map_res, 3, generator=generator).to(dev).requires_grad_(True)
@@ -57,8 +63,9 @@ def run(
     background = random_backgrounds(views, res, res, generator).to(dev)
 
     def forward() -> torch.Tensor:
-        mesh = RenderMesh(surface(control), surface.normals(control), tris, uvs, uv_faces,
-                          albedo, normal_map)  # fmt: skip
+        mesh = RenderMesh(
+            surface(control), surface.normals(control), tris, uvs, uv_faces, albedo, normal_map
+        )
         image = render(mesh, cameras, res, background, light_pos=lights).image
         return downsample(image, clip_res) if clip_res != res else image
 
@@ -98,8 +105,9 @@ def run(
             model.encode_image(batch).sum().backward()
 
         clip_s = median_seconds(clip_step, repeats)
-        result.update(clip=vs_clip, clip_ms=round(1e3 * clip_s, 1),
-                      render_share=round(total_s / clip_s, 3))  # fmt: skip
+        result.update(
+            clip=vs_clip, clip_ms=round(1e3 * clip_s, 1), render_share=round(total_s / clip_s, 3)
+        )
     result["peak_mem_mb"] = round(
         torch.cuda.max_memory_allocated(dev) / 2**20 if dev.type == "cuda" else _peak_rss_mb(), 1
     )

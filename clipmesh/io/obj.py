@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .atomic import atomic_write
 
 __all__ = ["ObjMesh", "read_obj", "write_obj"]
 
@@ -138,14 +139,8 @@ def write_obj(
         corner = faces.astype(str)
     chunks.append("".join(f"f {a} {b} {c}\n" for a, b, c in corner))
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.writelines(chunks)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    text = "".join(chunks).encode("utf-8")
+    atomic_write(path, lambda handle: handle.write(text))
 
 
 def _rows(tag: str, values: np.ndarray) -> str:

@@ -92,15 +92,28 @@ def antialias(
         differ = tri_img[p] != tri_img[q]
         p, q = p[differ], q[differ]
         for s, o in ((p, q), (q, p)):
-            delta, target = _blend(s, o, flat, tri_img, depth_img, screen, tris, neighbours,
-                                   facing, horizontal, height, width)  # fmt: skip
+            delta, target = _blend(
+                s,
+                o,
+                flat,
+                tri_img,
+                depth_img,
+                screen,
+                tris,
+                neighbours,
+                facing,
+                horizontal,
+                height,
+                width,
+            )
             deltas.append(delta)
             targets.append(target)
     return flat.index_add(0, torch.cat(targets), torch.cat(deltas)).view_as(color)
 
 
-def _blend(s, o, flat, tri_img, depth_img, screen, tris, neighbours, facing, horizontal,
-           height, width):  # fmt: skip
+def _blend(
+    s, o, flat, tri_img, depth_img, screen, tris, neighbours, facing, horizontal, height, width
+):
     """Blend deltas for pixel pairs (s, o) where s's triangle may have a silhouette edge
     between the two centres. Returns (delta [n,C], pixel [n]) for the pairs that have one."""
     tri = tri_img[s]
@@ -115,8 +128,10 @@ def _blend(s, o, flat, tri_img, depth_img, screen, tris, neighbours, facing, hor
     orient = facing[view, tri][:, None]
 
     def edge_at(x, y):
-        return orient * ((b[..., 0] - a[..., 0]) * (y[:, None] - a[..., 1])
-                         - (b[..., 1] - a[..., 1]) * (x[:, None] - a[..., 0]))  # fmt: skip
+        return orient * (
+            (b[..., 0] - a[..., 0]) * (y[:, None] - a[..., 1])
+            - (b[..., 1] - a[..., 1]) * (x[:, None] - a[..., 0])
+        )
 
     es, eo = edge_at(sx, sy), edge_at(ox, oy)  # [n,3], positive inside
     with torch.no_grad():

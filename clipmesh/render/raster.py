@@ -231,8 +231,9 @@ def _covering_candidates(
         chunk = max(1, MAX_CANDIDATES // (block_h * block_w))
         for first in range(0, size, chunk):
             sel = members[first : first + chunk]
-            pixel, key = _test_block(packed[sel], pairs[sel], block_h, block_w, n_tris, height,
-                                     width)  # fmt: skip
+            pixel, key = _test_block(
+                packed[sel], pairs[sel], block_h, block_w, n_tris, height, width
+            )
             pixels.append(pixel)
             keys.append(key)
     return torch.cat(pixels), torch.cat(keys)
@@ -309,8 +310,11 @@ def _triangle_setup(clip: torch.Tensor, tris: torch.Tensor, height: int, width: 
 
     corner = screen[:, tris]  # [B,F,3 corners,3]
     opposite = corner.roll(-2, dims=2)  # corner k+2 faces edge k
-    area = (coeff[..., 0, 0] * opposite[..., 0, 0] + coeff[..., 0, 1] * opposite[..., 0, 1]
-            + coeff[..., 0, 2])  # fmt: skip
+    area = (
+        coeff[..., 0, 0] * opposite[..., 0, 0]
+        + coeff[..., 0, 1] * opposite[..., 0, 1]
+        + coeff[..., 0, 2]
+    )
     coeff = coeff * torch.sign(area)[..., None, None]  # now positive inside, either winding
     owns = (coeff[..., 0] > 0) | ((coeff[..., 0] == 0) & (coeff[..., 1] > 0))
     safe_area = torch.where(area == 0, torch.ones_like(area), area).abs()
@@ -432,7 +436,8 @@ def interpolate_derivatives(
         base = _combine(values, frags.bary.detach())
         steps = []
         for shift in ((1.0, 0.0), (0.0, 1.0)):
-            bary, _ = _barycentrics(clip_pos.detach(), tris, frags.pixel, frags.triangle,
-                                    height, width, shift)  # fmt: skip
+            bary, _ = _barycentrics(
+                clip_pos.detach(), tris, frags.pixel, frags.triangle, height, width, shift
+            )
             steps.append(_combine(values, bary) - base)
         return torch.stack(steps, dim=-1).reshape(len(base), -1)

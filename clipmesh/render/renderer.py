@@ -35,9 +35,12 @@ class RenderMesh:
         normals: [V,3] vertex normals, e.g. the exact limit normals (any length > 0).
         tris: [F,3] int64 triangles, counter-clockwise from outside.
         uvs: [T,2] UV points; uv_faces: [F,3] their index per face corner.
-        albedo: [H,W,4] RGBA texture, straight (not premultiplied) alpha, row 0 at the top.
-        normal_map: [h,w,3] tangent-space normal map stored as (n + 1) / 2, or None.
+        albedo: [H,W,4] RGBA texture, straight (not premultiplied) alpha, row 0 at the top;
+            or one per material (a list) with ``material``.
+        normal_map: [h,w,3] tangent-space normal map stored as (n + 1) / 2, or None; or a
+            list, one per material (None entries: no normal map for that material).
         neighbours: [F,3] ``edge_neighbours(tris)``; computed on first use when None.
+        material: [F] int64 material of each triangle (indexes the map lists), or None.
     """
 
     positions: Tensor
@@ -45,9 +48,10 @@ class RenderMesh:
     tris: Tensor
     uvs: Tensor
     uv_faces: Tensor
-    albedo: Tensor
-    normal_map: Tensor | None = None
+    albedo: Tensor | list[Tensor]
+    normal_map: Tensor | list[Tensor | None] | None = None
     neighbours: Tensor | None = None
+    material: Tensor | None = None
 
 
 @dataclass
@@ -129,24 +133,49 @@ def render(
 
 
 class _TextureLookup:
-    """Samples the mesh's maps at fragments, with mip pyramids built once per render."""
+    """Samples the mesh's maps at fragments, per material, with mip pyramids built once."""
 
     def __init__(self, mesh: RenderMesh, clip: Tensor, tris: Tensor, boundary: str, filter: str):
         self.mesh, self.clip, self.tris = mesh, clip, tris
         self.boundary, self.filter = boundary, filter
         self.mipmapped = filter == "linear-mipmap-linear"
-        self.pyramids: dict[str, list[Tensor]] = {}
+        self.pyramids: dict[tuple[str, int], list[Tensor]] = {}
 
-    def __call__(self, name: str, frags: Fragments, uv: Tensor) -> Tensor:
-        tex = getattr(self.mesh, name)
+    def __call__(self, name: str, frags: Fragments, uv: Tensor, default: Tensor) -> Tensor:
+        """Samples [N,C] of map ``name``; ``default`` [C] where a material has no such map."""
+        maps = getattr(self.mesh, name)
+        if not isinstance(maps, (list, tuple)):
+            return self._sample(name, 0, maps, frags, uv, slice(None))
+        material = self.mesh.material.to(uv.device)[frags.triangle]
+        out = default.to(uv).expand(len(uv), -1).clone()
+        for index, tex in enumerate(maps):
+            if tex is None:
+                continue
+            chosen = torch.nonzero(material == index).squeeze(1)
+            if chosen.numel():
+                out = out.index_copy(0, chosen, self._sample(name, index, tex, frags, uv, chosen))
+        return out
+
+    def _sample(self, name, index, tex, frags, uv, chosen) -> Tensor:
         if not self.mipmapped:
-            return texture(tex, uv, filter=self.filter, boundary=self.boundary)
-        if name not in self.pyramids:
-            self.pyramids[name] = build_mipmaps(tex)
-        uv_da = interpolate_derivatives(self.mesh.uvs, frags, self.mesh.uv_faces, self.clip,
-                                        self.tris)  # fmt: skip
-        return texture(tex, uv, uv_da=uv_da, filter=self.filter, boundary=self.boundary,
-                       mip=self.pyramids[name])  # fmt: skip
+            return texture(tex, uv[chosen], filter=self.filter, boundary=self.boundary)
+        if (name, index) not in self.pyramids:
+            self.pyramids[name, index] = build_mipmaps(tex)
+        uv_da = interpolate_derivatives(
+            self.mesh.uvs, frags, self.mesh.uv_faces, self.clip, self.tris
+        )[chosen]
+        return texture(
+            tex,
+            uv[chosen],
+            uv_da=uv_da,
+            filter=self.filter,
+            boundary=self.boundary,
+            mip=self.pyramids[name, index],
+        )
+
+
+#: Tangent-space "no change" colour of a missing normal map.
+FLAT_NORMAL = torch.tensor([0.5, 0.5, 1.0])
 
 
 def _shade(
@@ -160,7 +189,7 @@ def _shade(
 ) -> tuple[Tensor, Tensor]:
     """Colour [N,3] and alpha [N,1] of one layer's fragments."""
     uv = interpolate(mesh.uvs, frags, mesh.uv_faces)
-    rgba = lookup("albedo", frags, uv)
+    rgba = lookup("albedo", frags, uv, torch.tensor([UNTEXTURED_GREY] * 3 + [1.0]))
     albedo, alpha = rgba[:, :3], rgba[:, 3:4]
     if textured is not None:
         flat = ~textured.to(albedo.device)[frags.view][:, None]
@@ -173,7 +202,8 @@ def _shade(
     if frames is not None:
         tangent = interpolate(frames.tangent, frags, frames.index)
         sign = torch.sign(interpolate(frames.sign, frags, frames.index))
-        normal = perturb_normals(normal, tangent, sign, lookup("normal_map", frags, uv))
+        normal_rgb = lookup("normal_map", frags, uv, FLAT_NORMAL)
+        normal = perturb_normals(normal, tangent, sign, normal_rgb)
     else:
         normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     position = interpolate(mesh.positions, frags, tris)

@@ -1,0 +1,221 @@
+"""``python -m clipmesh generate``: a prompt (and optional meshes) in, OBJ + MTL + PNG out.
+
+The run's inputs are written to ``DIR/run.json`` first, so ``--resume DIR`` can rebuild the
+same scene and continue from ``DIR/checkpoint.pt``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from pathlib import Path
+
+from ..geometry import triangulate_loops
+from ..io import read_obj
+from ..io.export import write_json, write_object, write_preview_grid
+from ..optim.config import PRESETS, Config, preset
+from ..scene import Scene, SceneObject, template_sphere
+
+log = logging.getLogger("clipmesh")
+
+RUN_FILE = "run.json"
+ABLATION_FLAGS = {
+    "no_limit": "limit_surface",
+    "no_backgrounds": "backgrounds",
+    "no_reposition": "reposition",
+    "no_high_res": "high_res",
+}
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "generate",
+        help="optimize meshes and maps toward a prompt",
+        description="Optimize the template sphere (or the given meshes) and their texture and "
+        "normal maps until their renders match the prompt under CLIP, then write OBJ + MTL + "
+        "PNG maps per object, the config as JSON and a preview grid.",
+    )
+    parser.add_argument("--prompt", help="what to make, e.g. 'a red chair'")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default="standard")
+    parser.add_argument(
+        "--mesh",
+        type=Path,
+        action="append",
+        default=[],
+        help="an .obj to optimize (repeatable; default: the template sphere)",
+    )
+    parser.add_argument(
+        "--frozen",
+        type=Path,
+        action="append",
+        default=[],
+        help="an .obj kept as it is, as context (repeatable)",
+    )
+    parser.add_argument("--out", type=Path, help="output folder")
+    parser.add_argument(
+        "--resume",
+        type=Path,
+        metavar="DIR",
+        help="continue the run in DIR from its last checkpoint",
+    )
+    parser.add_argument(
+        "--clip",
+        action="append",
+        default=[],
+        metavar="MODEL[:TAG]",
+        help="open_clip model and pretrained tag or weights file (repeatable: "
+        "an ensemble); default ViT-B-32:openai",
+    )
+    for name in (
+        "iterations",
+        "batch",
+        "render_res",
+        "texture_res",
+        "level",
+        "seed",
+        "checkpoint_every",
+    ):
+        parser.add_argument("--" + name.replace("_", "-"), type=int)
+    parser.add_argument("--device", help="auto (default), cpu, cuda or mps")
+    for flag in ABLATION_FLAGS:
+        parser.add_argument(
+            "--" + flag.replace("_", "-"),
+            action="store_true",
+            help="ablation: switch off " + ABLATION_FLAGS[flag].replace("_", " "),
+        )
+    parser.set_defaults(run=run)
+
+
+def _config_from_args(args: argparse.Namespace) -> Config:
+    overrides = {}
+    for name in (
+        "iterations",
+        "batch",
+        "render_res",
+        "texture_res",
+        "level",
+        "seed",
+        "checkpoint_every",
+        "device",
+    ):
+        if getattr(args, name) is not None:
+            overrides[name] = getattr(args, name)
+    if args.clip:
+        models = []
+        for spec in args.clip:
+            name, _, tag = spec.partition(":")
+            models.append((name, tag or None))
+        overrides["clip_models"] = tuple(models)
+    for flag, switch in ABLATION_FLAGS.items():
+        if getattr(args, flag):
+            overrides[switch] = False
+    return preset(args.preset, **overrides)
+
+
+def _load_object(path: Path, frozen: bool) -> SceneObject:
+    mesh = read_obj(path)
+    tris = triangulate_loops(mesh.loop_vertices, mesh.loop_totals, mesh.vertices)
+    uv_faces = None if mesh.loop_uvs is None else mesh.loop_uvs[tris.corners]
+    return SceneObject(
+        path.stem,
+        mesh.vertices,
+        tris.faces,
+        mesh.uvs,
+        uv_faces,
+        trainable=frozenset() if frozen else frozenset({"vertices", "texture", "normal_map"}),
+    )
+
+
+def build_scene(prompt: str, meshes: list[Path], frozen: list[Path]) -> Scene:
+    """The scene of a command line: the meshes (or the template sphere) and frozen context."""
+    objects = [_load_object(p, False) for p in meshes] or [template_sphere()]
+    objects += [_load_object(p, True) for p in frozen]
+    names = [o.name for o in objects]
+    for i, obj in enumerate(objects):  # file stems may repeat: make names unique
+        if names.count(obj.name) > 1:
+            obj.name = f"{obj.name}_{i}"
+    return Scene(objects, prompt)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from ..guidance import OfflineError
+    from ..optim.loop import NumericalError, generate
+    from ..optim.preview import orbit_cameras, render_result
+
+    if args.resume:
+        out = args.resume
+        saved = _read_run(out)
+        prompt, meshes, frozen = saved["prompt"], saved["meshes"], saved["frozen"]
+        config = Config.from_dict(saved["config"])
+    else:
+        if not args.prompt or not args.out:
+            log.error("error: --prompt and --out are needed (or --resume DIR)")
+            return 2
+        out, prompt = args.out, args.prompt
+        meshes = [str(p.resolve()) for p in args.mesh]
+        frozen = [str(p.resolve()) for p in args.frozen]
+        config = _config_from_args(args)
+        out.mkdir(parents=True, exist_ok=True)
+        write_json(
+            out / RUN_FILE,
+            {"prompt": prompt, "meshes": meshes, "frozen": frozen, "config": config.to_dict()},
+        )
+    scene = build_scene(prompt, [Path(p) for p in meshes], [Path(p) for p in frozen])
+    write_json(out / "config.json", {"prompt": prompt, **config.to_dict()})
+
+    bar = tqdm(total=config.iterations, desc="generating", unit="it", dynamic_ncols=True)
+
+    def on_progress(progress) -> None:
+        bar.n = progress.iteration
+        bar.set_postfix(loss=f"{progress.loss:.4f}")
+        bar.refresh()
+
+    failed = None
+    try:
+        result = generate(
+            scene, config, on_progress=on_progress, checkpoint_dir=out, resume=bool(args.resume)
+        )
+    except OfflineError as error:
+        bar.close()
+        log.error("error: %s", error)
+        return 2
+    except NumericalError as error:
+        failed, result = error, error.result
+    bar.close()
+
+    for obj in result.objects:
+        write_object(
+            out,
+            obj.name,
+            obj.vertices,
+            obj.faces,
+            obj.uvs,
+            obj.uv_faces,
+            obj.albedo,
+            obj.normal_map,
+            obj.normals,
+        )
+    centre, radius = scene.bounding_sphere()
+    images = render_result(scene, result.objects, orbit_cameras(centre, radius, 8))
+    write_preview_grid(out / "preview.png", images.numpy(), columns=4)
+    log.info(
+        "%d iterations, final loss %.4f; wrote %s",
+        result.iterations,
+        result.losses[-1] if result.losses else float("nan"),
+        out,
+    )
+    if failed is not None:
+        log.error("error: %s", failed)
+        return 3
+    return 0
+
+
+def _read_run(folder: Path) -> dict:
+    import json
+
+    path = folder / RUN_FILE
+    if not path.exists():
+        raise ValueError(f"{folder} holds no run to resume ({RUN_FILE} is missing)")
+    return json.loads(path.read_text(encoding="utf-8"))

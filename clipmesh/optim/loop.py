@@ -1,0 +1,411 @@
+"""``generate``: the paper's optimization loop, the one API every front calls.
+
+One iteration: sample B views of the scene (cameras, lights, backgrounds, image offsets, half
+of them untextured early on), render them, score them under CLIP against the prompt (and each
+object's own prompt on views framed on it), add the Laplacian of the control meshes with its
+decaying weight (and the prior loss when a prior is configured), step Adam with the decaying
+learning rate, clamp the maps. A non-finite loss or parameter restores the last good state and
+halves the learning rate; three in a row stop the run with :class:`NumericalError`, which
+carries what was optimized until then.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..render.antialias import edge_neighbours
+from ..render.augment import random_backgrounds
+from ..render.camera import image_offsets, light_directions, sample_cameras
+from ..render.renderer import render
+from ..scene import Scene
+from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+from .config import Config
+from .losses import laplacian_weight, lr_factor
+from .state import ObjectState, scene_mesh
+
+__all__ = ["NumericalError", "ObjectResult", "Progress", "Result", "generate", "pick_device"]
+
+log = logging.getLogger(__name__)
+
+#: Bad iterations in a row that end a run.
+MAX_BAD_STEPS = 3
+
+
+@dataclass
+class ObjectResult:
+    """One optimized (or frozen) object, in object coordinates.
+
+    Attributes:
+        name: the scene object's name.
+        vertices: [N,3] vertices of the rendered mesh (the limit surface at its level).
+        normals: [N,3] their unit normals.
+        faces, uvs, uv_faces: its topology and UVs.
+        control_vertices: [n,3] the optimized control mesh.
+        albedo: [H,W,4] RGBA and normal_map: [H,W,3], in [0,1], unblurred.
+    """
+
+    name: str
+    vertices: np.ndarray
+    normals: np.ndarray
+    faces: np.ndarray
+    uvs: np.ndarray
+    uv_faces: np.ndarray
+    control_vertices: np.ndarray
+    albedo: np.ndarray
+    normal_map: np.ndarray
+
+
+@dataclass
+class Result:
+    """What a run produced: every object, the loss per iteration, how far it got."""
+
+    objects: list[ObjectResult]
+    losses: list[float]
+    iterations: int
+    stopped: bool = False
+
+
+@dataclass
+class Progress:
+    """What the progress callback receives every ``config.progress_every`` iterations."""
+
+    iteration: int  # iterations done
+    iterations: int  # of the run
+    loss: float
+    parts: dict[str, float]
+    elapsed_s: float
+    eta_s: float
+    snapshot: Callable[[], list[ObjectResult]]  # the current state, computed when called
+
+
+class NumericalError(RuntimeError):
+    """The loss or the parameters kept turning non-finite; ``result`` holds the last good
+    state."""
+
+    def __init__(self, message: str, result: Result):
+        super().__init__(message)
+        self.result = result
+
+
+def pick_device(name: str) -> torch.device:
+    """'auto' picks CUDA, then Apple MPS, then the CPU; other names are taken as given."""
+    if name != "auto":
+        return torch.device(name)
+    if torch.cuda.is_available():
+        return torch.device("cuda")
+    if getattr(torch.backends, "mps", None) and torch.backends.mps.is_available():
+        return torch.device("mps")
+    return torch.device("cpu")
+
+
+@dataclass
+class _Run:
+    """Everything that changes during a run (and goes into checkpoints)."""
+
+    iteration: int = 0
+    laplacian: float = 0.0
+    lr_scale: float = 1.0  # halved by every recovery from a non-finite step
+    losses: list[float] = field(default_factory=list)
+    bad_in_a_row: int = 0
+
+
+def generate(
+    scene: Scene,
+    config: Config,
+    *,
+    on_progress: Callable[[Progress], bool | None] | None = None,
+    guidance=None,
+    prior: Callable[[str], Sequence[torch.Tensor]] | None = None,
+    checkpoint_dir: str | Path | None = None,
+    resume: bool = False,
+) -> Result:
+    """Optimize the scene's trainable parts toward its prompt(s).
+
+    Args:
+        scene: the objects and the prompt.
+        config: every setting (see :class:`Config` and its presets).
+        on_progress: called every ``config.progress_every`` iterations and at the end; return
+            True to stop: the run then returns what it has (``Result.stopped``).
+        guidance: a ``ClipGuidance``; by default one is loaded for ``config.clip_models``.
+        prior: prompt -> per-model target image embeddings, sampled once (the diffusion
+            prior); needed when ``config.prior_weight`` > 0.
+        checkpoint_dir: where ``checkpoint.pt`` is written every ``config.checkpoint_every``
+            iterations (atomically); with ``resume``, the run continues from it.
+
+    Returns:
+        The result. Raises :class:`NumericalError` (with the partial result) when the run
+        becomes numerically unstable.
+    """
+    device = pick_device(config.device)
+    if config.prior_weight > 0 and prior is None:
+        raise ValueError("prior_weight > 0 needs a diffusion prior (prior=...)")
+    if guidance is None:
+        from ..guidance import ClipGuidance, ModelSpec
+
+        guidance = ClipGuidance([ModelSpec(n, t) for n, t in config.clip_models], device=device)
+    torch.manual_seed(config.seed)
+    rng = np.random.default_rng(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    states = [ObjectState.build(obj, config, device, rng) for obj in scene.objects]
+    params = [p for s in states for p in s.parameters()]
+    optimizer = torch.optim.Adam(params, lr=config.lr)
+    run = _Run(laplacian=config.laplacian_start)
+    checkpoint = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir else None
+    if resume and checkpoint is not None and checkpoint.exists():
+        _restore(load_checkpoint(checkpoint), params, optimizer, generator, run)
+        log.info("resumed from %s at iteration %d", checkpoint, run.iteration)
+
+    centre, radius = scene.bounding_sphere()
+    # Without the high-resolution step (an ablation), views are rendered at CLIP's input size.
+    res = config.render_res if config.high_res else max(guidance.input_sizes)
+    neighbours = None
+    prior_targets = {}
+    if prior is not None and config.prior_weight > 0:
+        prompts = {scene.prompt} | {o.prompt for o in scene.objects if o.prompt}
+        prior_targets = {p: list(prior(p)) for p in prompts}
+    good = _snapshot(params, optimizer)
+    start = time.perf_counter()
+    start_iteration = run.iteration
+
+    def results() -> list[ObjectResult]:
+        return [_object_result(s) for s in states]
+
+    while run.iteration < config.iterations:
+        it = run.iteration
+        for group in optimizer.param_groups:
+            group["lr"] = config.lr * run.lr_scale * lr_factor(it, config.lr_decay)
+        run.laplacian = laplacian_weight(
+            run.laplacian, it, config.laplacian_min, config.laplacian_decay
+        )
+        mesh = scene_mesh(states, config)
+        if neighbours is None:
+            neighbours = edge_neighbours(mesh.tris)
+        mesh.neighbours = neighbours
+        parts = _losses(
+            scene,
+            states,
+            mesh,
+            config,
+            guidance,
+            generator,
+            device,
+            res,
+            it,
+            centre,
+            radius,
+            prior_targets,
+            run.laplacian,
+        )
+        loss = sum(parts.values())
+        optimizer.zero_grad(set_to_none=True)
+        finite = bool(torch.isfinite(loss))
+        if finite:
+            loss.backward()
+            optimizer.step()
+            for s in states:
+                s.clamp_maps()
+            finite = all(bool(torch.isfinite(p).all()) for p in params)
+        if not finite:
+            run.bad_in_a_row += 1
+            run.lr_scale *= 0.5
+            _load_snapshot(good, params, optimizer)
+            log.warning(
+                "iteration %d: non-finite %s; restored the last good state, learning "
+                "rate halved (x%.3g)",
+                it,
+                "loss" if not math.isfinite(loss.item()) else "parameters",
+                run.lr_scale,
+            )
+            if run.bad_in_a_row >= MAX_BAD_STEPS:
+                raise NumericalError(
+                    f"the optimization became numerically unstable: {MAX_BAD_STEPS} "
+                    f"non-finite steps in a row at iteration {it}; the result holds the last "
+                    "good state (try a lower learning rate)",
+                    Result(results(), run.losses, run.iteration, stopped=True),
+                )
+            continue
+        run.bad_in_a_row = 0
+        run.losses.append(loss.item())
+        run.iteration += 1
+        done = run.iteration
+        # The checkpoint first: a run stopped from the callback can still be resumed from here.
+        if (
+            checkpoint is not None
+            and config.checkpoint_every
+            and done % config.checkpoint_every == 0
+        ):
+            save_checkpoint(checkpoint, _checkpoint_state(params, optimizer, generator, run))
+        if done % config.progress_every == 0 or done == config.iterations:
+            good = _snapshot(params, optimizer)
+            if on_progress is not None:
+                elapsed = time.perf_counter() - start
+                rate = elapsed / max(1, done - start_iteration)
+                stop = on_progress(
+                    Progress(
+                        done,
+                        config.iterations,
+                        run.losses[-1],
+                        {k: v.item() for k, v in parts.items()},
+                        elapsed,
+                        rate * (config.iterations - done),
+                        results,
+                    )
+                )
+                if stop:
+                    log.info("stopped at iteration %d on request", done)
+                    return Result(results(), run.losses, done, stopped=True)
+    return Result(results(), run.losses, run.iteration)
+
+
+def _losses(
+    scene,
+    states,
+    mesh,
+    config,
+    guidance,
+    generator,
+    device,
+    res,
+    it,
+    centre,
+    radius,
+    prior_targets,
+    laplacian,
+) -> dict[str, torch.Tensor]:
+    """The loss terms of one iteration."""
+    early = it < config.untextured_until * config.iterations
+
+    def views(centre, radius, n):
+        return _render_views(mesh, config, generator, device, res, centre, radius, n, early)
+
+    images = views(centre, radius, config.batch)
+    parts = {"clip": config.clip_weight * guidance.loss(images, [scene.prompt])}
+    if scene.prompt in prior_targets:
+        parts["prior"] = config.prior_weight * guidance.loss(
+            images, targets=prior_targets[scene.prompt]
+        )
+    for state in states:
+        prompt = state.obj.prompt
+        if not prompt:
+            continue
+        with torch.no_grad():
+            points = state.rendered_points()[0]
+            low, high = points.min(0).values, points.max(0).values
+            own_centre = ((low + high) / 2).cpu().numpy()
+            own_radius = float((points - (low + high) / 2).norm(dim=1).max())
+        own = views(own_centre, own_radius, config.object_views or config.batch)
+        parts[f"clip:{state.obj.name}"] = config.clip_weight * guidance.loss(own, [prompt])
+        if prompt in prior_targets:
+            parts[f"prior:{state.obj.name}"] = config.prior_weight * guidance.loss(
+                own, targets=prior_targets[prompt]
+            )
+    lap = [s.laplacian(s.control) for s in states if s.control.requires_grad]
+    if lap:
+        parts["laplacian"] = laplacian * torch.stack(lap).mean()
+    return parts
+
+
+def _render_views(mesh, config, generator, device, res, centre, radius, n, early) -> torch.Tensor:
+    """Render n augmented views framed on (centre, radius): [n,res,res,3]. All randomness
+    comes from ``generator`` (on the CPU), so runs are reproducible and resumable."""
+    cameras = sample_cameras(
+        n,
+        generator=generator,
+        centre=tuple(float(c) for c in centre),
+        radius=radius,
+        elevation_max_deg=config.elevation_max_deg,
+        elevation_beta=config.elevation_beta,
+        fov=config.fov_deg,
+        distance=config.distance,
+    )
+    lights = light_directions(cameras, generator).to(device)
+    cameras = cameras.to(device)
+    if config.backgrounds:
+        background = random_backgrounds(n, res, res, generator).to(device)
+    else:
+        background = torch.ones(1, res, res, 3, device=device)
+    offsets = None
+    if config.reposition:
+        offsets = image_offsets(n, generator, config.max_offset).to(device)
+    textured = None
+    if early:
+        textured = torch.arange(n, device=device) >= n // 2  # the first half untextured
+    return render(
+        mesh,
+        cameras,
+        res,
+        background,
+        light_pos=lights,
+        layers=config.layers,
+        textured=textured,
+        offsets=offsets,
+    ).image
+
+
+def _object_result(state: ObjectState) -> ObjectResult:
+    with torch.no_grad():
+        points, normals = state.rendered_points(world=False)
+        return ObjectResult(
+            name=state.obj.name,
+            vertices=points.cpu().numpy().astype(np.float64),
+            normals=normals.cpu().numpy().astype(np.float64),
+            faces=state.faces.cpu().numpy(),
+            uvs=state.uvs.cpu().numpy().astype(np.float64),
+            uv_faces=state.uv_faces.cpu().numpy(),
+            control_vertices=state.control.detach().cpu().numpy().astype(np.float64),
+            albedo=state.albedo.detach().cpu().numpy().astype(np.float64),
+            normal_map=state.normal_map.detach().cpu().numpy().astype(np.float64),
+        )
+
+
+def _snapshot(params, optimizer) -> dict:
+    return {
+        "params": [p.detach().clone() for p in params],
+        "optimizer": copy.deepcopy(optimizer.state_dict()),
+    }
+
+
+def _load_snapshot(snapshot, params, optimizer) -> None:
+    with torch.no_grad():
+        for p, saved in zip(params, snapshot["params"], strict=True):
+            p.copy_(saved)
+    optimizer.load_state_dict(copy.deepcopy(snapshot["optimizer"]))
+
+
+def _checkpoint_state(params, optimizer, generator, run: _Run) -> dict:
+    return {
+        "params": [p.detach().cpu() for p in params],
+        "optimizer": optimizer.state_dict(),
+        "generator": generator.get_state(),
+        "iteration": run.iteration,
+        "laplacian": run.laplacian,
+        "lr_scale": run.lr_scale,
+        "losses": list(run.losses),
+        "bad_in_a_row": run.bad_in_a_row,
+    }
+
+
+def _restore(state: dict, params, optimizer, generator, run: _Run) -> None:
+    if len(state["params"]) != len(params):
+        raise ValueError("the checkpoint does not match this scene (different parameters)")
+    with torch.no_grad():
+        for p, saved in zip(params, state["params"], strict=True):
+            if p.shape != saved.shape:
+                raise ValueError("the checkpoint does not match this scene (different shapes)")
+            p.copy_(saved.to(p.device))
+    optimizer.load_state_dict(state["optimizer"])
+    generator.set_state(state["generator"])
+    run.iteration = int(state["iteration"])
+    run.laplacian = float(state["laplacian"])
+    run.lr_scale = float(state["lr_scale"])
+    run.losses = [float(x) for x in state["losses"]]
+    run.bad_in_a_row = int(state["bad_in_a_row"])

@@ -1,0 +1,43 @@
+"""The regularizer and the schedules of the paper's loss (shared/DESIGN.md)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = ["UniformLaplacian", "laplacian_weight", "lr_factor"]
+
+
+class UniformLaplacian:
+    """Mean squared distance of each control vertex to the mean of its one-ring.
+
+    Built once from the control mesh's faces; loose vertices (no neighbours) contribute 0.
+    """
+
+    def __init__(self, faces: np.ndarray, n_vertices: int, device: torch.device | str = "cpu"):
+        pairs = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+        edges = np.unique(np.sort(pairs, axis=1), axis=0)
+        self.edges = torch.from_numpy(edges).to(device)
+        degree = np.bincount(edges.reshape(-1), minlength=n_vertices).astype(np.float64)
+        self.inverse_degree = torch.from_numpy(1.0 / np.maximum(degree, 1.0)).to(device)
+        self.has_ring = torch.from_numpy(degree > 0).to(device)
+
+    def __call__(self, vertices: torch.Tensor) -> torch.Tensor:
+        """vertices [n,3] -> scalar."""
+        a, b = self.edges[:, 0], self.edges[:, 1]
+        ring_sum = (
+            torch.zeros_like(vertices).index_add(0, a, vertices[b]).index_add(0, b, vertices[a])
+        )
+        ring_mean = ring_sum * self.inverse_degree.to(vertices.dtype)[:, None]
+        offset = (vertices - ring_mean)[self.has_ring]
+        return offset.square().sum(dim=1).mean()
+
+
+def lr_factor(iteration: int, decay: float) -> float:
+    """The learning-rate factor 10^(-decay * it)."""
+    return 10.0 ** (-decay * iteration)
+
+
+def laplacian_weight(previous: float, iteration: int, minimum: float, decay: float) -> float:
+    """lambda_t = (lambda_{t-1} - min) * 10^(-decay * it) + min."""
+    return (previous - minimum) * 10.0 ** (-decay * iteration) + minimum

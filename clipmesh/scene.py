@@ -1,0 +1,118 @@
+"""What the optimizer works on: objects with control meshes, maps, transforms and roles.
+
+A :class:`Scene` is plain data (numpy arrays), so every front (the CLI, the Blender worker,
+tests) builds one the same way; :func:`clipmesh.generate` turns it into torch state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import MeshError, uv_sphere, validate_mesh
+
+__all__ = ["TRAINABLE", "Scene", "SceneObject", "initial_albedo", "template_sphere"]
+
+#: What an object may optimize; an empty set means frozen (it only gives context).
+TRAINABLE = frozenset({"vertices", "texture", "normal_map"})
+
+#: The paper's initial texture: uniform random colour, alpha 0.85 (transparency can be learned,
+#: so the shape may cheat its genus).
+INITIAL_ALPHA = 0.85
+
+
+@dataclass
+class SceneObject:
+    """One object taking part in a generation.
+
+    Attributes:
+        name: unique within the scene; names the output files.
+        vertices: [n,3] control vertices in object coordinates.
+        faces: [F,3] triangles (``geometry.triangulate`` makes them from polygons).
+        uvs, uv_faces: [T,2] UVs and their [F,3] index per face corner; None: an xatlas
+            atlas is made.
+        albedo: [H,W,4] RGBA in [0,1] (row 0 at the top), or None for the paper's start
+            (random colour, alpha 0.85) at the configured texture size.
+        normal_map: [H,W,3] tangent-space normal map in [0,1], or None for flat (0.5, 0.5, 1).
+        transform: [4,4] object-to-world matrix.
+        trainable: subset of ``TRAINABLE``; empty = frozen context.
+        prompt: an optional prompt of its own (it also gets views framed on it).
+        level: limit-surface level of this object, or None for the configured one.
+    """
+
+    name: str
+    vertices: np.ndarray
+    faces: np.ndarray
+    uvs: np.ndarray | None = None
+    uv_faces: np.ndarray | None = None
+    albedo: np.ndarray | None = None
+    normal_map: np.ndarray | None = None
+    transform: np.ndarray = field(default_factory=lambda: np.eye(4))
+    trainable: frozenset[str] = TRAINABLE
+    prompt: str | None = None
+    level: int | None = None
+
+    def __post_init__(self) -> None:
+        self.vertices = np.asarray(self.vertices, dtype=np.float64)
+        self.faces = np.asarray(self.faces, dtype=np.int64)
+        self.trainable = frozenset(self.trainable)
+        unknown = self.trainable - TRAINABLE
+        if unknown:
+            raise ValueError(
+                f"object {self.name!r}: unknown trainable parts {sorted(unknown)}; "
+                f"choose from {sorted(TRAINABLE)}"
+            )
+        self.transform = np.asarray(self.transform, dtype=np.float64)
+        if self.transform.shape != (4, 4) or not np.isfinite(self.transform).all():
+            raise ValueError(f"object {self.name!r}: transform must be a finite 4x4 matrix")
+        try:
+            validate_mesh(self.vertices, self.faces)
+        except MeshError as error:
+            raise MeshError(f"object {self.name!r}: {error}") from None
+
+    @property
+    def frozen(self) -> bool:
+        return not self.trainable
+
+    def world_vertices(self) -> np.ndarray:
+        """[n,3] control vertices in world coordinates."""
+        return self.vertices @ self.transform[:3, :3].T + self.transform[:3, 3]
+
+
+@dataclass
+class Scene:
+    """The objects and the prompt that scores the whole scene."""
+
+    objects: list[SceneObject]
+    prompt: str
+
+    def __post_init__(self) -> None:
+        if not self.objects:
+            raise ValueError("the scene has no objects")
+        if not self.prompt or not self.prompt.strip():
+            raise ValueError("the prompt is empty")
+        names = [o.name for o in self.objects]
+        if len(set(names)) != len(names):
+            raise ValueError(f"object names must be unique, got {names}")
+        if all(o.frozen for o in self.objects):
+            raise ValueError("every object is frozen: nothing to optimize")
+
+    def bounding_sphere(self) -> tuple[np.ndarray, float]:
+        """Centre [3] and radius of the world-space bounding box's sphere of all objects."""
+        points = np.vstack([o.world_vertices() for o in self.objects])
+        low, high = points.min(0), points.max(0)
+        centre = (low + high) / 2
+        return centre, float(np.linalg.norm(points - centre, axis=1).max())
+
+
+def template_sphere(name: str = "sphere", prompt: str | None = None) -> SceneObject:
+    """The paper's starting shape: a UV sphere of 610 vertices (about 600) with UVs."""
+    mesh = uv_sphere()
+    return SceneObject(name, mesh.vertices, mesh.faces, mesh.uvs, mesh.uv_faces, prompt=prompt)
+
+
+def initial_albedo(size: int, generator: np.random.Generator) -> np.ndarray:
+    """[size,size,4] uniform random colour with the paper's initial alpha."""
+    rgb = generator.random((size, size, 3))
+    return np.concatenate([rgb, np.full((size, size, 1), INITIAL_ALPHA)], axis=-1)

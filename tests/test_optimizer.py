@@ -1,0 +1,355 @@
+"""The optimizer end to end with a tiny CLIP made in-process (random weights, no download)."""
+
+import itertools
+import logging
+import math
+
+import numpy as np
+import pytest
+import torch
+from tiny_clip import make_tiny_guidance
+
+from clipmesh.geometry import grid, uv_sphere
+from clipmesh.optim import Config
+from clipmesh.optim.loop import NumericalError, generate
+from clipmesh.optim.preview import render_result
+from clipmesh.render import (
+    Cameras,
+    RenderMesh,
+    light_directions,
+    look_at,
+    perspective,
+    random_backgrounds,
+    render,
+    sample_cameras,
+)
+from clipmesh.render.camera import orbit_eye
+from clipmesh.scene import TRAINABLE, Scene, SceneObject, template_sphere
+
+SMALL = dict(
+    iterations=4,
+    batch=2,
+    render_res=32,
+    texture_res=16,
+    progress_every=2,
+    checkpoint_every=2,
+    device="cpu",
+    laplacian_start=1.0,
+)
+
+
+@pytest.fixture(scope="module")
+def guidance():
+    return make_tiny_guidance(seed=0)
+
+
+def small_sphere(**kwargs) -> SceneObject:
+    mesh = uv_sphere(12, 8)
+    return SceneObject("sphere", mesh.vertices, mesh.faces, mesh.uvs, mesh.uv_faces, **kwargs)
+
+
+def textured_plane() -> SceneObject:
+    plane = grid(2, 2, size=3.0)
+    albedo = np.random.default_rng(5).random((8, 8, 4))
+    albedo[..., 3] = 1.0
+    transform = np.eye(4)
+    transform[2, 3] = -1.2  # below the sphere
+    return SceneObject(
+        "plane",
+        plane.vertices,
+        plane.faces,
+        plane.uvs,
+        plane.uv_faces,
+        albedo=albedo,
+        transform=transform,
+        trainable=frozenset(),
+    )
+
+
+@pytest.mark.parametrize(
+    "trainable",
+    [frozenset(c) for n in (1, 2, 3) for c in itertools.combinations(sorted(TRAINABLE), n)],
+    ids=lambda t: "+".join(sorted(t)),
+)
+def test_every_trainable_combination_runs_and_moves_only_its_parts(guidance, trainable):
+    start = small_sphere(trainable=trainable)
+    before = generate(
+        Scene([start], "a red cube"), Config(**{**SMALL, "iterations": 0}), guidance=guidance
+    ).objects[0]
+    result = generate(
+        Scene([small_sphere(trainable=trainable)], "a red cube"), Config(**SMALL), guidance=guidance
+    )
+    after = result.objects[0]
+    assert len(result.losses) == 4 and all(math.isfinite(x) for x in result.losses)
+    for part, field in (
+        ("vertices", "control_vertices"),
+        ("texture", "albedo"),
+        ("normal_map", "normal_map"),
+    ):
+        same = np.array_equal(getattr(before, field), getattr(after, field))
+        assert same != (part in trainable), f"{field} {'moved' if same else 'frozen'} wrongly"
+    assert 0.0 <= after.albedo.min() and after.albedo.max() <= 1.0
+
+
+def test_two_objects_with_a_frozen_textured_plane(guidance):
+    plane = textured_plane()
+    result = generate(
+        Scene([small_sphere(), plane], "a ball on a table"), Config(**SMALL), guidance=guidance
+    )
+    sphere_out, plane_out = result.objects
+    assert np.array_equal(plane_out.control_vertices, plane.vertices.astype(np.float32))
+    assert np.array_equal(plane_out.albedo, plane.albedo.astype(np.float32))
+    assert not np.array_equal(
+        sphere_out.control_vertices, small_sphere().vertices.astype(np.float32)
+    )
+
+
+def test_same_seed_same_result_and_another_seed_differs(guidance):
+    runs = [
+        generate(Scene([small_sphere()], "a chair"), Config(**SMALL, seed=s), guidance=guidance)
+        for s in (3, 3, 4)
+    ]
+    assert runs[0].losses == runs[1].losses
+    assert np.array_equal(runs[0].objects[0].vertices, runs[1].objects[0].vertices)
+    assert runs[0].losses != runs[2].losses
+
+
+def test_resume_from_a_checkpoint_equals_the_uninterrupted_run(guidance, tmp_path):
+    config = Config(**{**SMALL, "iterations": 6})
+    whole = generate(Scene([small_sphere()], "a lamp"), config, guidance=guidance)
+
+    def stop_at_four(progress):
+        return progress.iteration == 4
+
+    part = generate(
+        Scene([small_sphere()], "a lamp"),
+        config,
+        guidance=guidance,
+        on_progress=stop_at_four,
+        checkpoint_dir=tmp_path,
+    )
+    assert part.stopped and part.iterations == 4
+    resumed = generate(
+        Scene([small_sphere()], "a lamp"),
+        config,
+        guidance=guidance,
+        checkpoint_dir=tmp_path,
+        resume=True,
+    )
+    assert resumed.iterations == 6
+    assert resumed.losses == whole.losses
+    for a, b in zip(resumed.objects, whole.objects, strict=True):
+        assert np.array_equal(a.vertices, b.vertices) and np.array_equal(a.albedo, b.albedo)
+
+
+class FlakyGuidance:
+    """Wraps guidance; its loss is NaN on the calls listed."""
+
+    def __init__(self, inner, bad_calls):
+        self.inner, self.bad_calls, self.calls = inner, set(bad_calls), 0
+        self.input_sizes = inner.input_sizes
+
+    def loss(self, images, prompts=None, *, targets=None):
+        self.calls += 1
+        value = self.inner.loss(images, prompts, targets=targets)
+        return value * float("nan") if self.calls in self.bad_calls else value
+
+
+def test_a_non_finite_loss_restores_and_is_reported(guidance, caplog):
+    caplog.set_level(logging.WARNING)
+    result = generate(
+        Scene([small_sphere()], "a vase"), Config(**SMALL), guidance=FlakyGuidance(guidance, {3})
+    )
+    assert result.iterations == 4 and all(math.isfinite(x) for x in result.losses)
+    assert any("restored the last good state" in r.getMessage() for r in caplog.records)
+    assert np.isfinite(result.objects[0].vertices).all()
+
+
+def test_three_non_finite_steps_in_a_row_stop_with_the_last_good_state(guidance):
+    with pytest.raises(NumericalError, match="numerically unstable") as caught:
+        generate(
+            Scene([small_sphere()], "a vase"),
+            Config(**SMALL),
+            guidance=FlakyGuidance(guidance, {3, 4, 5}),
+        )
+    partial = caught.value.result
+    assert partial.iterations == 2 and np.isfinite(partial.objects[0].vertices).all()
+
+
+def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    d = torch.cdist(torch.from_numpy(a), torch.from_numpy(b))
+    return float(d.min(1).values.mean() + d.min(0).values.mean())
+
+
+def _mesh(vertices, normals, mesh, albedo) -> RenderMesh:
+    return RenderMesh(
+        torch.tensor(vertices, dtype=torch.float32),
+        torch.tensor(normals, dtype=torch.float32),
+        torch.from_numpy(mesh.faces),
+        torch.from_numpy(mesh.uvs).float(),
+        torch.from_numpy(mesh.uv_faces),
+        albedo,
+    )
+
+
+def _centred(guidance, probe: torch.Tensor):
+    """A random model's embeddings share one dominant direction (cosines near 1 between any
+    two images). Subtracting its mean over typical renders from the final LayerNorm's bias
+    leaves an embedding that depends on the image: a usable stand-in for a trained CLIP."""
+    for member in guidance.members:
+        pooled: list[torch.Tensor] = []
+        norm = member.model.visual.ln_post
+        hook = norm.register_forward_hook(
+            lambda module, args, out, pooled=pooled: pooled.append(out[:, 0])
+        )
+        with torch.no_grad():
+            guidance.encode_images(probe)
+            hook.remove()
+            norm.bias -= pooled[-1].mean(0)
+    return guidance
+
+
+@pytest.mark.slow
+def test_optimization_moves_toward_its_objective():
+    """The text target replaced by the tiny model's embedding of renders of a known target (a
+    red ellipsoid): from the red template sphere, optimizing its shape lowers the loss on fixed
+    views and brings the shape closer to the target."""
+    sphere = uv_sphere(24, 16)
+    stretch = np.array([1.5, 0.7, 0.7])
+    target_vertices = sphere.vertices * stretch
+    red = np.zeros((16, 16, 4))
+    red[..., 0], red[..., 3] = 0.9, 1.0
+    target = _mesh(target_vertices, sphere.vertices / stretch, sphere, torch.tensor(red).float())
+    template = template_sphere()
+    start = SceneObject(
+        "sphere",
+        template.vertices,
+        template.faces,
+        template.uvs,
+        template.uv_faces,
+        albedo=red,
+        trainable=frozenset({"vertices"}),
+    )
+    scene = Scene([start], "a red ellipsoid")
+    res, close = 48, dict(distance=(2.5, 3.5), fov=(40.0, 50.0))
+
+    generator = torch.Generator().manual_seed(1)
+    probe_cameras = sample_cameras(16, generator=generator, **close)
+    probe_mesh = _mesh(template.vertices, template.vertices, template, torch.rand(16, 16, 4))
+    with torch.no_grad():
+        probe = torch.cat(
+            [
+                render(
+                    m,
+                    probe_cameras,
+                    res,
+                    random_backgrounds(16, res, res, generator),
+                    light_pos=light_directions(probe_cameras, generator),
+                ).image
+                for m in (target, probe_mesh)
+            ]
+        )
+    guidance = _centred(make_tiny_guidance(seed=0), probe)
+
+    views = 8
+    eye = orbit_eye(
+        torch.zeros(3),
+        torch.full((views,), 3.0),
+        torch.arange(views) * 45.0,
+        torch.full((views,), 15.0),
+    )
+    cameras = Cameras(
+        look_at(eye, torch.zeros(3)),
+        perspective(torch.full((views,), 45.0)),
+        eye,
+        torch.full((views,), 45.0),
+    )
+    white = torch.ones(1, res, res, 3)
+    with torch.no_grad():
+        embedding = [
+            e.mean(0)
+            for e in guidance.encode_images(
+                render(target, cameras, res, white, light_pos=eye).image
+            )
+        ]
+
+    config = Config(
+        iterations=80,
+        batch=8,
+        render_res=res,
+        texture_res=16,
+        device="cpu",
+        clip_weight=0.0,
+        prior_weight=1.0,
+        laplacian_start=2.0,
+        lr=0.01,
+        progress_every=80,
+        checkpoint_every=0,
+        distance=close["distance"],
+        fov_deg=close["fov"],
+        max_offset=0.1,
+        backgrounds=False,
+        untextured_until=0.0,
+        seed=2,
+    )
+    result = generate(scene, config, guidance=guidance, prior=lambda prompt: embedding)
+
+    def fixed_view_loss(objects) -> float:
+        with torch.no_grad():
+            images = render_result(scene, objects, cameras, res)
+            return guidance.loss(images, targets=embedding).item()
+
+    initial = generate(
+        scene, config.replace(iterations=0), guidance=guidance, prior=lambda prompt: embedding
+    ).objects
+    loss_before, loss_after = fixed_view_loss(initial), fixed_view_loss(result.objects)
+    chamfer_before = _chamfer(template.vertices, target_vertices)
+    chamfer_after = _chamfer(result.objects[0].control_vertices, target_vertices)
+    print(
+        f"fixed-view loss {loss_before:.4f} -> {loss_after:.4f}, "
+        f"chamfer {chamfer_before:.4f} -> {chamfer_after:.4f}"
+    )
+    assert loss_after < loss_before
+    assert chamfer_after < 0.95 * chamfer_before
+
+
+@pytest.mark.parametrize("switch", ["limit_surface", "backgrounds", "reposition", "high_res"])
+def test_each_ablation_switch_runs(guidance, switch):
+    result = generate(
+        Scene([small_sphere()], "a cup"), Config(**SMALL, **{switch: False}), guidance=guidance
+    )
+    assert all(math.isfinite(x) for x in result.losses)
+    if switch == "limit_surface":  # the control mesh itself is rendered
+        assert np.allclose(result.objects[0].vertices, result.objects[0].control_vertices)
+
+
+def test_per_object_prompt_adds_views_scored_against_it_and_atlas_without_uvs(guidance):
+    plain = uv_sphere(10, 6)
+    no_uvs = SceneObject(
+        "blob",
+        plain.vertices * 0.5,
+        plain.faces,
+        prompt="a small blue ball",
+        transform=np.diag([1.0, 1.0, 1.0, 1.0]),
+    )
+    seen = []
+    generate(
+        Scene([small_sphere(), no_uvs], "two balls"),
+        Config(**SMALL),
+        guidance=guidance,
+        on_progress=lambda progress: seen.append(set(progress.parts)),
+    )
+    assert seen and all({"clip", "clip:blob", "laplacian"} <= parts for parts in seen)
+
+
+def test_iteration_benchmark_reports_its_ratio():
+    from tiny_clip import TINY_MODEL_NAME, register_tiny_config
+
+    from clipmesh.bench import iteration
+
+    register_tiny_config()
+    report = iteration.run("draft", iterations=4, model=TINY_MODEL_NAME, device="cpu", repeats=1)
+    assert {"preset", "device", "iteration_ms", "clip_ms", "overhead_ratio"} <= report.keys()
+    assert report["overhead_ratio"] == pytest.approx(
+        report["iteration_ms"] / report["clip_ms"], rel=0.01
+    )

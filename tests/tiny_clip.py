@@ -1,0 +1,71 @@
+"""A tiny open_clip model built in-process (random weights, no download), for tests.
+
+``make_tiny_clip(seed)`` gives a real open_clip ``CLIP`` (ViT image tower, transformer text
+tower, open_clip's own tokenizer) with 32-d embeddings and 32^2 inputs: a forward pass takes
+milliseconds on a CPU. ``make_tiny_guidance(seed)`` wraps it (or an ensemble of several seeds)
+in ``ClipGuidance``. The architecture is registered with open_clip under ``TINY_MODEL_NAME``,
+so ``ModelSpec(TINY_MODEL_NAME, pretrained=path)`` loads it like any other model.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import open_clip
+import torch
+from torch import nn
+
+from clipmesh.guidance import ClipGuidance, Tokenizer
+
+TINY_MODEL_NAME = "clipmesh-tiny-test"
+TINY_CONFIG = {
+    "embed_dim": 32,
+    "vision_cfg": {"image_size": 32, "layers": 2, "width": 64, "patch_size": 8},
+    # The full CLIP vocabulary, so open_clip's SimpleTokenizer (BPE) works unchanged.
+    "text_cfg": {"context_length": 16, "vocab_size": 49408, "width": 64, "heads": 2, "layers": 2},
+}
+
+
+def register_tiny_config() -> str:
+    """Register the tiny architecture with open_clip's model-config registry; its name.
+
+    ``open_clip.add_model_config`` (the public way) takes a JSON file whose stem is the model
+    name; the registry keeps the parsed config, so the file need not outlive the call.
+    """
+    if TINY_MODEL_NAME not in open_clip.list_models():
+        with tempfile.TemporaryDirectory() as folder:
+            path = Path(folder) / f"{TINY_MODEL_NAME}.json"
+            path.write_text(json.dumps(TINY_CONFIG))
+            open_clip.add_model_config(path)
+    return TINY_MODEL_NAME
+
+
+@functools.cache
+def tiny_tokenizer() -> Tokenizer:
+    """open_clip's tokenizer for the tiny model (built once: reading the BPE merges is slow)."""
+    return open_clip.get_tokenizer(register_tiny_config())
+
+
+def make_tiny_clip(seed: int = 0) -> tuple[nn.Module, Tokenizer]:
+    """(model, tokenizer): a random tiny open_clip CLIP, the same for the same seed.
+
+    The global torch RNG is left as it was.
+    """
+    name = register_tiny_config()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = open_clip.create_model(name, pretrained=None)
+    return model.eval(), tiny_tokenizer()
+
+
+def make_tiny_guidance(seed: int | Sequence[int] = 0, device: str = "cpu") -> ClipGuidance:
+    """``ClipGuidance`` over tiny models: one per seed (a sequence of seeds: an ensemble)."""
+    seeds = [seed] if isinstance(seed, int) else list(seed)
+    built = [make_tiny_clip(s) for s in seeds]
+    return ClipGuidance.from_models(
+        [model for model, _ in built], [tokenizer for _, tokenizer in built], device=device
+    )
