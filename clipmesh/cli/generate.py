@@ -19,6 +19,16 @@ from ..scene import Scene, SceneObject, template_sphere
 log = logging.getLogger("clipmesh")
 
 RUN_FILE = "run.json"
+#: Config fields that the command line can override directly.
+INT_OPTIONS = (
+    "iterations",
+    "batch",
+    "render_res",
+    "texture_res",
+    "level",
+    "seed",
+    "checkpoint_every",
+)
 ABLATION_FLAGS = {
     "no_limit": "limit_surface",
     "no_backgrounds": "backgrounds",
@@ -66,15 +76,7 @@ def add_parser(subparsers) -> None:
         help="open_clip model and pretrained tag or weights file (repeatable: "
         "an ensemble); default ViT-B-32:openai",
     )
-    for name in (
-        "iterations",
-        "batch",
-        "render_res",
-        "texture_res",
-        "level",
-        "seed",
-        "checkpoint_every",
-    ):
+    for name in INT_OPTIONS:
         parser.add_argument("--" + name.replace("_", "-"), type=int)
     parser.add_argument("--device", help="auto (default), cpu, cuda or mps")
     for flag in ABLATION_FLAGS:
@@ -88,16 +90,7 @@ def add_parser(subparsers) -> None:
 
 def _config_from_args(args: argparse.Namespace) -> Config:
     overrides = {}
-    for name in (
-        "iterations",
-        "batch",
-        "render_res",
-        "texture_res",
-        "level",
-        "seed",
-        "checkpoint_every",
-        "device",
-    ):
+    for name in (*INT_OPTIONS, "device"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
     if args.clip:

@@ -148,6 +148,8 @@ def generate(
     device = pick_device(config.device)
     if config.prior_weight > 0 and prior is None:
         raise ValueError("prior_weight > 0 needs a diffusion prior (prior=...)")
+    if config.clip_weight <= 0 and config.prior_weight <= 0:
+        raise ValueError("clip_weight and prior_weight are both 0: nothing guides the run")
     if guidance is None:
         from ..guidance import ClipGuidance, ModelSpec
 
@@ -172,6 +174,9 @@ def generate(
     if prior is not None and config.prior_weight > 0:
         prompts = {scene.prompt} | {o.prompt for o in scene.objects if o.prompt}
         prior_targets = {p: list(prior(p)) for p in prompts}
+    context = _Context(
+        scene, states, config, guidance, generator, device, res, centre, radius, prior_targets
+    )
     good = _snapshot(params, optimizer)
     start = time.perf_counter()
     start_iteration = run.iteration
@@ -190,21 +195,7 @@ def generate(
         if neighbours is None:
             neighbours = edge_neighbours(mesh.tris)
         mesh.neighbours = neighbours
-        parts = _losses(
-            scene,
-            states,
-            mesh,
-            config,
-            guidance,
-            generator,
-            device,
-            res,
-            it,
-            centre,
-            radius,
-            prior_targets,
-            run.laplacian,
-        )
+        parts = _losses(context, mesh, it, run.laplacian)
         loss = sum(parts.values())
         optimizer.zero_grad(set_to_none=True)
         finite = bool(torch.isfinite(loss))
@@ -266,29 +257,35 @@ def generate(
     return Result(results(), run.losses, run.iteration)
 
 
-def _losses(
-    scene,
-    states,
-    mesh,
-    config,
-    guidance,
-    generator,
-    device,
-    res,
-    it,
-    centre,
-    radius,
-    prior_targets,
-    laplacian,
-) -> dict[str, torch.Tensor]:
+@dataclass
+class _Context:
+    """What stays fixed during a run and every iteration needs."""
+
+    scene: Scene
+    states: list[ObjectState]
+    config: Config
+    guidance: object
+    generator: torch.Generator
+    device: torch.device
+    res: int  # render resolution
+    centre: np.ndarray  # the scene's bounding sphere
+    radius: float
+    prior_targets: dict[str, list[torch.Tensor]]
+
+
+def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.Tensor]:
     """The loss terms of one iteration."""
+    scene, states, config, guidance = ctx.scene, ctx.states, ctx.config, ctx.guidance
+    prior_targets = ctx.prior_targets
     early = it < config.untextured_until * config.iterations
 
     def views(centre, radius, n):
-        return _render_views(mesh, config, generator, device, res, centre, radius, n, early)
+        return _render_views(ctx, mesh, centre, radius, n, early)
 
-    images = views(centre, radius, config.batch)
-    parts = {"clip": config.clip_weight * guidance.loss(images, [scene.prompt])}
+    images = views(ctx.centre, ctx.radius, config.batch)
+    parts = {}
+    if config.clip_weight:
+        parts["clip"] = config.clip_weight * guidance.loss(images, [scene.prompt])
     if scene.prompt in prior_targets:
         parts["prior"] = config.prior_weight * guidance.loss(
             images, targets=prior_targets[scene.prompt]
@@ -303,7 +300,8 @@ def _losses(
             own_centre = ((low + high) / 2).cpu().numpy()
             own_radius = float((points - (low + high) / 2).norm(dim=1).max())
         own = views(own_centre, own_radius, config.object_views or config.batch)
-        parts[f"clip:{state.obj.name}"] = config.clip_weight * guidance.loss(own, [prompt])
+        if config.clip_weight:
+            parts[f"clip:{state.obj.name}"] = config.clip_weight * guidance.loss(own, [prompt])
         if prompt in prior_targets:
             parts[f"prior:{state.obj.name}"] = config.prior_weight * guidance.loss(
                 own, targets=prior_targets[prompt]
@@ -314,9 +312,10 @@ def _losses(
     return parts
 
 
-def _render_views(mesh, config, generator, device, res, centre, radius, n, early) -> torch.Tensor:
+def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> torch.Tensor:
     """Render n augmented views framed on (centre, radius): [n,res,res,3]. All randomness
-    comes from ``generator`` (on the CPU), so runs are reproducible and resumable."""
+    comes from the run's generator (on the CPU), so runs are reproducible and resumable."""
+    config, generator, device, res = ctx.config, ctx.generator, ctx.device, ctx.res
     cameras = sample_cameras(
         n,
         generator=generator,
