@@ -32,8 +32,9 @@ class SceneObject:
         faces: [F,3] triangles (``geometry.triangulate`` makes them from polygons).
         uvs, uv_faces: [T,2] UVs and their [F,3] index per face corner; None: an xatlas
             atlas is made.
-        albedo: [H,W,4] RGBA in [0,1] (row 0 at the top), or None for the paper's start
-            (random colour, alpha 0.85) at the configured texture size.
+        albedo: [H,W,4] RGBA in [0,1] (row 0 at the top), or None: the paper's start (random
+            colour, alpha 0.85, at the configured texture size) when the texture is optimized,
+            plain opaque grey when it is not.
         normal_map: [H,W,3] tangent-space normal map in [0,1], or None for flat (0.5, 0.5, 1).
         transform: [4,4] object-to-world matrix.
         trainable: subset of ``TRAINABLE``; empty = frozen context.

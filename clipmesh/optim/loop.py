@@ -154,7 +154,6 @@ def generate(
         from ..guidance import ClipGuidance, ModelSpec
 
         guidance = ClipGuidance([ModelSpec(n, t) for n, t in config.clip_models], device=device)
-    torch.manual_seed(config.seed)
     rng = np.random.default_rng(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     states = [ObjectState.build(obj, config, device, rng) for obj in scene.objects]

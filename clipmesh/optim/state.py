@@ -68,7 +68,14 @@ class ObjectState:
     ) -> ObjectState:
         uvs, uv_faces = (obj.uvs, obj.uv_faces) if obj.uvs is not None else _atlas(obj)
         size = config.texture_res
-        albedo = obj.albedo if obj.albedo is not None else initial_albedo(size, rng)
+        if obj.albedo is not None:
+            albedo = obj.albedo
+        elif obj.frozen or "texture" not in obj.trainable:
+            # An untextured object whose texture is not optimized: plain opaque grey, not the
+            # random start the optimized textures get.
+            albedo = np.broadcast_to(np.array([0.5, 0.5, 0.5, 1.0]), (4, 4, 4))
+        else:
+            albedo = initial_albedo(size, rng)
         normal_map = obj.normal_map
         if normal_map is None:
             shape = albedo.shape[:2] if obj.frozen else (size, size)
