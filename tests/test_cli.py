@@ -178,3 +178,13 @@ def test_generate_without_the_weights_says_what_to_fetch_once(tmp_path):
     assert result.stderr.count("Cannot load CLIP model 'ViT-B-32'") == 1, result.stderr
     assert "timm/vit_base_patch32_clip_224.openai" in result.stderr
     assert "Traceback" not in result.stderr and "Retry" not in result.stderr
+
+
+def test_clip_specs_keep_hub_names_whole():
+    from clipmesh.cli.generate import parse_clip_spec
+
+    assert parse_clip_spec("ViT-B-32") == ("ViT-B-32", None)
+    assert parse_clip_spec("ViT-L-14:laion2b_s32b_b82k") == ("ViT-L-14", "laion2b_s32b_b82k")
+    assert parse_clip_spec("ViT-B-32:/w/model.safetensors") == ("ViT-B-32", "/w/model.safetensors")
+    hub = "hf-hub:laion/CLIP-ViT-B-32-laion2B-s34B-b79K"
+    assert parse_clip_spec(hub) == (hub, None)

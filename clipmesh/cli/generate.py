@@ -96,13 +96,21 @@ def _config_from_args(args: argparse.Namespace) -> Config:
     if args.clip:
         models = []
         for spec in args.clip:
-            name, _, tag = spec.partition(":")
-            models.append((name, tag or None))
+            models.append(parse_clip_spec(spec))
         overrides["clip_models"] = tuple(models)
     for flag, switch in ABLATION_FLAGS.items():
         if getattr(args, flag):
             overrides[switch] = False
     return preset(args.preset, **overrides)
+
+
+def parse_clip_spec(spec: str) -> tuple[str, str | None]:
+    """'NAME[:TAG]' -> (name, tag). open_clip's own 'hf-hub:' and 'local-dir:' names hold a
+    colon and carry their weights: they have no tag."""
+    if spec.startswith(("hf-hub:", "local-dir:")):
+        return spec, None
+    name, _, tag = spec.partition(":")
+    return name, tag or None
 
 
 def _load_object(path: Path, frozen: bool) -> SceneObject:
