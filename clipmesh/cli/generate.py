@@ -79,6 +79,20 @@ def add_parser(subparsers) -> None:
     for name in INT_OPTIONS:
         parser.add_argument("--" + name.replace("_", "-"), type=int)
     parser.add_argument("--device", help="auto (default), cpu, cuda or mps")
+    parser.add_argument(
+        "--prior",
+        metavar="FILE",
+        dest="prior_checkpoint",
+        help="a diffusion prior checkpoint (adds the paper's prior loss)",
+    )
+    parser.add_argument(
+        "--prior-model", help="the CLIP model the prior was trained for (default ViT-B-32)"
+    )
+    parser.add_argument(
+        "--prior-steps",
+        type=int,
+        help="DDIM steps for the prior's sampling (default: full sampling)",
+    )
     for flag in ABLATION_FLAGS:
         parser.add_argument(
             "--" + flag.replace("_", "-"),
@@ -90,9 +104,11 @@ def add_parser(subparsers) -> None:
 
 def _config_from_args(args: argparse.Namespace) -> Config:
     overrides = {}
-    for name in (*INT_OPTIONS, "device"):
+    for name in (*INT_OPTIONS, "device", "prior_checkpoint", "prior_model", "prior_steps"):
         if getattr(args, name) is not None:
             overrides[name] = getattr(args, name)
+    if overrides.get("prior_checkpoint"):
+        overrides["prior_checkpoint"] = str(Path(overrides["prior_checkpoint"]).resolve())
     if args.clip:
         models = []
         for spec in args.clip:

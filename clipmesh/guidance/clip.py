@@ -525,8 +525,11 @@ class ClipGuidance(nn.Module):
         cache_dir: str | os.PathLike[str] | None = None,
         offline: bool | None = None,
         models: Sequence[ModelEntry] | None = None,
+        names: Sequence[str | None] | None = None,
     ) -> None:
         super().__init__()
+        if names is None:
+            names = [spec.name for spec in specs] if models is None else [None] * len(models)
         if models is None:
             # Every member's weights first, before building any model: an ensemble missing
             # several files reports them all in one message.
@@ -548,6 +551,11 @@ class ClipGuidance(nn.Module):
         for parameter in self.members.parameters():
             parameter.requires_grad_(False)
         self.input_sizes: list[int] = [member.size[0] for member in self.members]
+        if len(names) != len(self.members):
+            raise ValueError(f"{len(names)} names for {len(self.members)} models")
+        # The open_clip model name of each member (None where unknown): what a diffusion
+        # prior, trained for one CLIP model, is matched against.
+        self.names: list[str | None] = list(names)
         # prompt -> per-model [D_m] embeddings. A plain dict: not part of the state_dict.
         self._text_cache: dict[str, list[Tensor]] = {}
         self.eval()
@@ -559,6 +567,7 @@ class ClipGuidance(nn.Module):
         tokenizers: Sequence[Tokenizer] | Tokenizer,
         *,
         device: str | torch.device = "cpu",
+        names: Sequence[str | None] | None = None,
     ) -> ClipGuidance:
         """Guidance from already-built open_clip models (one tokenizer each, or one for all).
 
@@ -573,7 +582,7 @@ class ClipGuidance(nn.Module):
         for model, tokenizer in zip(models, tokenizers, strict=True):
             pp = open_clip.get_model_preprocess_cfg(model)
             entries.append((model, tokenizer, pp["size"], tuple(pp["mean"]), tuple(pp["std"])))
-        return cls(models=entries, device=device)
+        return cls(models=entries, device=device, names=names)
 
     def train(self, mode: bool = True) -> ClipGuidance:
         # The encoders are fixed functions: an optimizer calling .train() on everything must
@@ -657,8 +666,9 @@ class ClipGuidance(nn.Module):
 
         - ``prompts``: one prompt for all images, or one per image (``B`` of them);
         - ``targets``: per model a ``[D_m]`` or ``[B, D_m]`` embedding (e.g. the diffusion
-          prior's samples, or embeddings of reference images); normalized here. Not detached:
-          pass detached tensors for fixed targets.
+          prior's samples, or embeddings of reference images), or None to leave that model
+          out (a prior serves only the CLIP model it was trained for); normalized here. Not
+          detached: pass detached tensors for fixed targets.
 
         ``images`` as in ``encode_images``. Differentiable with respect to ``images``.
         """
@@ -676,6 +686,11 @@ class ClipGuidance(nn.Module):
             assert targets is not None
             if len(targets) != len(self.members):
                 raise ValueError(f"{len(targets)} targets for {len(self.members)} models")
+            if all(target is None for target in targets):
+                raise ValueError("every target is None")
+            kept = [i for i, target in enumerate(targets) if target is not None]
+            image_embeddings = [image_embeddings[i] for i in kept]
+            targets = [targets[i] for i in kept]
             target_embeddings = []
             for target, embeddings in zip(targets, image_embeddings, strict=True):
                 target = target.to(device=embeddings.device, dtype=torch.float32)

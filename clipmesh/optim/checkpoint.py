@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 import os
-import zipfile
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
@@ -136,7 +135,7 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
             f"{path}: refused or corrupt checkpoint (only tensors and plain values load with "
             f"weights_only=True): {error}"
         ) from error
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError) as error:
+    except Exception as error:
         # A truncated zip loses its central directory (RuntimeError from the stream reader);
         # damaged records surface as EOFError / ValueError / KeyError depending on where.
         raise CheckpointError(f"{path}: truncated or corrupt checkpoint: {error}") from error

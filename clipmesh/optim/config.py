@@ -45,7 +45,14 @@ class Config:
     # Loss.
     clip_models: tuple[tuple[str, str | None], ...] = (("ViT-B-32", "openai"),)
     clip_weight: float = 1.0
-    prior_weight: float = 0.0  # the diffusion prior's weight (0.33 in the paper, with a prior)
+    # The diffusion prior's loss, active when a prior is given (prior_checkpoint, or
+    # generate(prior=...)); its weight is the paper's. prior_model is the CLIP model the prior
+    # was trained for; prior_steps None samples fully (the paper's 1000 steps), else DDIM.
+    prior_weight: float = 0.33
+    prior_checkpoint: str | None = None
+    prior_model: str = "ViT-B-32"
+    prior_steps: int | None = None
+    prior_cond_scale: float = 1.0
 
     # Ablation switches (the paper's Table 2); all on for the full method.
     limit_surface: bool = True  # off: render the control mesh itself

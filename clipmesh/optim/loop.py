@@ -146,10 +146,9 @@ def generate(
         becomes numerically unstable.
     """
     device = pick_device(config.device)
-    if config.prior_weight > 0 and prior is None:
-        raise ValueError("prior_weight > 0 needs a diffusion prior (prior=...)")
-    if config.clip_weight <= 0 and config.prior_weight <= 0:
-        raise ValueError("clip_weight and prior_weight are both 0: nothing guides the run")
+    prior_active = config.prior_weight > 0 and (prior is not None or config.prior_checkpoint)
+    if config.clip_weight <= 0 and not prior_active:
+        raise ValueError("clip_weight is 0 and there is no prior loss: nothing guides the run")
     if guidance is None:
         from ..guidance import ClipGuidance, ModelSpec
 
@@ -169,8 +168,10 @@ def generate(
     # Without the high-resolution step (an ablation), views are rendered at CLIP's input size.
     res = config.render_res if config.high_res else max(guidance.input_sizes)
     neighbours = None
+    if prior_active and prior is None:
+        prior = _load_prior(config, guidance, device)
     prior_targets = {}
-    if prior is not None and config.prior_weight > 0:
+    if prior_active:
         prompts = {scene.prompt} | {o.prompt for o in scene.objects if o.prompt}
         prior_targets = {p: list(prior(p)) for p in prompts}
     context = _Context(
@@ -347,6 +348,25 @@ def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> t
         textured=textured,
         offsets=offsets,
     ).image
+
+
+def _load_prior(config: Config, guidance, device: torch.device):
+    """The diffusion prior of ``config.prior_checkpoint`` as prompt -> targets."""
+    from ..guidance import DiffusionPrior, PriorTargets
+
+    path = Path(config.prior_checkpoint)
+    if not path.is_file():
+        raise FileNotFoundError(f"no diffusion prior checkpoint at {path}")
+    prior = DiffusionPrior.from_checkpoint(path, map_location=device).to(device).eval()
+    return PriorTargets(
+        prior,
+        config.prior_model,
+        guidance,
+        steps=config.prior_steps,
+        cond_scale=config.prior_cond_scale,
+        seed=config.seed,
+        prior_id=f"{path.resolve()}:{path.stat().st_size}",
+    )
 
 
 def _object_result(state: ObjectState) -> ObjectResult:
