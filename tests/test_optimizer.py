@@ -350,6 +350,7 @@ def test_iteration_benchmark_reports_its_ratio():
     register_tiny_config()
     report = iteration.run("draft", iterations=4, model=TINY_MODEL_NAME, device="cpu", repeats=1)
     assert {"preset", "device", "iteration_ms", "clip_ms", "overhead_ratio"} <= report.keys()
-    assert report["overhead_ratio"] == pytest.approx(
-        report["iteration_ms"] / report["clip_ms"], rel=0.01
-    )
+    # Both times are rounded to 0.1 ms, and the tiny model's step takes a few ms.
+    expected = report["iteration_ms"] / report["clip_ms"]
+    assert report["overhead_ratio"] == pytest.approx(expected, rel=0.1)
+    assert report["iteration_ms"] > 0 and report["clip_ms"] > 0

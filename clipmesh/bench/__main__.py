@@ -33,8 +33,18 @@ def main(argv: list[str] | None = None) -> int:
     iteration.add_argument("--iterations", type=int, default=6)
     iteration.add_argument("--clip", default="ViT-B-32", help="open_clip model (random weights)")
     iteration.add_argument("--device", default="auto")
+    prior = sub.add_parser("prior", help="diffusion-prior sampling: full against DDIM")
+    prior.add_argument("--json", action="store_true", help="print one JSON object")
+    prior.add_argument("--ddim-steps", type=int, default=50)
+    prior.add_argument("--device", default="cpu")
     args = parser.parse_args(argv)
 
+    if args.name == "prior":
+        from . import prior as bench_prior
+
+        json.dump(bench_prior.run(args.ddim_steps, device=args.device), sys.stdout)
+        sys.stdout.write("\n")
+        return 0
     if args.name == "iteration":
         from . import iteration as bench_iteration
 

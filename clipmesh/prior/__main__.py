@@ -1,0 +1,104 @@
+"""``python -m clipmesh.prior train``: train a diffusion prior on paired CLIP embeddings.
+
+Errors in the input (missing files, mismatched rows or widths, a --resume without a checkpoint
+or with one of another run) are reported in one line and exit with status 2, no traceback. On
+success the last line on stdout is a JSON summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from ..optim.checkpoint import CheckpointError
+from .train import PriorTrainingError, TrainSettings, train_prior
+
+log = logging.getLogger("clipmesh.prior")
+
+
+def _parser() -> argparse.ArgumentParser:
+    defaults = TrainSettings()
+    parser = argparse.ArgumentParser(prog="python -m clipmesh.prior", description=__doc__)
+    parser.add_argument("-q", "--quiet", action="store_true", help="only print errors")
+    sub = parser.add_subparsers(dest="command", required=True)
+    train = sub.add_parser(
+        "train",
+        help="train a prior",
+        description="Train a diffusion prior; the checkpoint is OUT/prior.pt.",
+    )
+    train.add_argument("--text-emb", type=Path, required=True, help="[N, d] .npy of text embeds")
+    train.add_argument("--image-emb", type=Path, required=True, help="[N, d] .npy of image embeds")
+    train.add_argument("--out", type=Path, required=True, help="output folder")
+    train.add_argument("--resume", action="store_true", help="continue from OUT/prior.pt")
+    train.add_argument("--steps", type=int, default=defaults.steps, help="total steps")
+    train.add_argument("--batch", type=int, default=defaults.batch)
+    train.add_argument("--lr", type=float, default=defaults.lr)
+    train.add_argument("--weight-decay", type=float, default=defaults.weight_decay)
+    train.add_argument("--grad-clip", type=float, default=defaults.grad_clip, help="0 = none")
+    arch = train.add_argument_group("prior architecture (PriorConfig; defaults: the published)")
+    arch.add_argument("--dim", type=int, default=None, help="default: the embeddings' width")
+    arch.add_argument("--depth", type=int, default=None)
+    arch.add_argument("--heads", type=int, default=None)
+    arch.add_argument("--dim-head", type=int, default=None)
+    arch.add_argument("--timesteps", type=int, default=None)
+    train.add_argument("--val-fraction", type=float, default=defaults.val_fraction)
+    train.add_argument("--val-every", type=int, default=defaults.val_every)
+    train.add_argument("--val-max", type=int, default=defaults.val_max, help="rows validated")
+    train.add_argument("--val-steps", type=int, default=defaults.val_steps, help="DDIM steps")
+    train.add_argument("--ema-decay", type=float, default=defaults.ema_decay)
+    train.add_argument("--checkpoint-every", type=int, default=defaults.checkpoint_every)
+    train.add_argument("--seed", type=int, default=defaults.seed)
+    train.add_argument("--device", default=defaults.device, help="torch device (default cpu)")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the exit status."""
+    args = _parser().parse_args(argv)
+    logging.basicConfig(
+        level=logging.ERROR if args.quiet else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    settings = TrainSettings(
+        steps=args.steps,
+        batch=args.batch,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        grad_clip=args.grad_clip,
+        ema_decay=args.ema_decay,
+        val_fraction=args.val_fraction,
+        val_every=args.val_every,
+        val_max=args.val_max,
+        val_steps=args.val_steps,
+        checkpoint_every=args.checkpoint_every,
+        seed=args.seed,
+        device=args.device,
+    )
+    try:
+        result = train_prior(
+            args.text_emb,
+            args.image_emb,
+            args.out,
+            settings,
+            resume=args.resume,
+            progress=not (args.quiet or args.no_progress),
+            dim=args.dim,
+            depth=args.depth,
+            heads=args.heads,
+            dim_head=args.dim_head,
+            timesteps=args.timesteps,
+        )
+    except (PriorTrainingError, CheckpointError) as error:
+        log.error("%s", error)
+        return 2
+    print(json.dumps(result.summary()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
