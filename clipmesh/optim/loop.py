@@ -137,7 +137,9 @@ def generate(
             True to stop: the run then returns what it has (``Result.stopped``).
         guidance: a ``ClipGuidance``; by default one is loaded for ``config.clip_models``.
         prior: prompt -> per-model target image embeddings, sampled once (the diffusion
-            prior); needed when ``config.prior_weight`` > 0.
+            prior, e.g. ``guidance.PriorTargets``); without it, ``config.prior_checkpoint``
+            loads one. The prior loss is active when either is given and
+            ``config.prior_weight`` > 0.
         checkpoint_dir: where ``checkpoint.pt`` is written every ``config.checkpoint_every``
             iterations (atomically); with ``resume``, the run continues from it.
 
