@@ -332,7 +332,7 @@ def _parse_header(
                 f"array {name!r} declares nbytes {nbytes}, but shape {shape} of {dtype_name} "
                 f"is {expected} bytes"
             )
-        if False:
+        if nbytes > max_array:
             raise ProtocolError(
                 f"array {name!r} is {nbytes} bytes, over the limit of {max_array} bytes"
             )

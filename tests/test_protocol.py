@@ -323,8 +323,9 @@ class RecordingStream:
 
 
 def test_oversized_header_refused_before_reading_it():
-    stream = RecordingStream(struct.pack("<I", 2**32 - 1) + b"{" * 100)
-    with pytest.raises(ProtocolError, match=r"header is 4294967295 bytes, over the limit"):
+    # Just over the default 1 MiB: a regression would allocate little, but still fail here.
+    stream = RecordingStream(struct.pack("<I", 2**20 + 1) + b"{" * 100)
+    with pytest.raises(ProtocolError, match=r"header is 1048577 bytes, over the limit of 1048576"):
         read_message(stream)
     assert sum(stream.requested) == 4
 
@@ -336,10 +337,10 @@ def test_oversized_header_refused_before_reading_it():
 
 
 def test_oversized_array_refused_before_reading_payload():
-    huge = entry(shape=[2**20, 2**10], nbytes=2**32)  # 4 GiB of float32
+    huge = entry(shape=[2**28 + 1], nbytes=2**30 + 4)  # one float32 over the default 1 GiB
     header = json.dumps(good_header(arrays=[huge])).encode()
     stream = RecordingStream(raw_frame(header, bytes(1000)))
-    with pytest.raises(ProtocolError, match=r"array 'a' is 4294967296 bytes, over the limit"):
+    with pytest.raises(ProtocolError, match=r"array 'a' is 1073741828 bytes, over the limit"):
         read_message(stream)
     assert sum(stream.requested) == 4 + len(header)
 

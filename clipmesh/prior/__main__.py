@@ -11,6 +11,7 @@ import argparse
 import json
 import logging
 import sys
+from dataclasses import fields
 from pathlib import Path
 
 from ..optim.checkpoint import CheckpointError
@@ -64,21 +65,8 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
-    settings = TrainSettings(
-        steps=args.steps,
-        batch=args.batch,
-        lr=args.lr,
-        weight_decay=args.weight_decay,
-        grad_clip=args.grad_clip,
-        ema_decay=args.ema_decay,
-        val_fraction=args.val_fraction,
-        val_every=args.val_every,
-        val_max=args.val_max,
-        val_steps=args.val_steps,
-        checkpoint_every=args.checkpoint_every,
-        seed=args.seed,
-        device=args.device,
-    )
+    # Every TrainSettings field has its option of the same name.
+    settings = TrainSettings(**{f.name: getattr(args, f.name) for f in fields(TrainSettings)})
     try:
         result = train_prior(
             args.text_emb,
@@ -96,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     except (PriorTrainingError, CheckpointError) as error:
         log.error("%s", error)
         return 2
-    print(json.dumps(result.summary()))
+    sys.stdout.write(json.dumps(result.summary()) + "\n")
     return 0
 
 
