@@ -182,9 +182,20 @@ def run(args: argparse.Namespace) -> int:
     scene = build_scene(prompt, [Path(p) for p in meshes], [Path(p) for p in frozen])
     write_json(out / "config.json", {"prompt": prompt, **config.to_dict()})
 
-    bar = tqdm(total=config.iterations, desc="generating", unit="it", dynamic_ncols=True)
+    bars = []  # made on the first report, so that nothing shows before the models load
 
     def on_progress(progress) -> None:
+        if not bars:
+            bars.append(
+                tqdm(
+                    total=config.iterations,
+                    desc="generating",
+                    unit="it",
+                    dynamic_ncols=True,
+                    initial=progress.iteration,
+                )
+            )
+        bar = bars[0]
         bar.n = progress.iteration
         bar.set_postfix(loss=f"{progress.loss:.4f}")
         bar.refresh()
@@ -195,12 +206,16 @@ def run(args: argparse.Namespace) -> int:
             scene, config, on_progress=on_progress, checkpoint_dir=out, resume=bool(args.resume)
         )
     except OfflineError as error:
-        bar.close()
-        log.error("error: %s", error)
+        log.error(
+            "error: %s\nOn the command line, a local weights file is --clip NAME:/path/to/file.",
+            error,
+        )
         return 2
     except NumericalError as error:
         failed, result = error, error.result
-    bar.close()
+    finally:
+        for bar in bars:
+            bar.close()
 
     for obj in result.objects:
         write_object(
