@@ -6,9 +6,10 @@ process.
 """
 
 from ..clipmesh_addon.registration import register_classes, unregister_classes
+from .add_template import CLIPMESH_OT_add_template
 
 # The bpy classes this package owns, registered in this order and unregistered in reverse.
-classes = ()
+classes = (CLIPMESH_OT_add_template,)
 
 
 def register():
