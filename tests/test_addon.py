@@ -11,48 +11,11 @@ import sys
 from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from extension import LOAD_EXTENSION, ROOT, load_extension, run_python, unload_extension
 
 # The name the extension package is loaded under. Blender uses "bl_ext.<repo>.clipmesh"; any
 # name other than the engine's "clipmesh" does here.
 EXT_NAME = "clipmesh_extension_under_test"
-
-# Loads the repository root as the package ``sys.argv[2]`` (argv[1] is the root), in a
-# subprocess and in this process alike.
-LOAD_EXTENSION = """
-import importlib.util, sys
-from pathlib import Path
-
-def load_extension(root, name):
-    spec = importlib.util.spec_from_file_location(
-        name, Path(root) / "__init__.py", submodule_search_locations=[str(root)]
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    try:
-        spec.loader.exec_module(module)
-    except BaseException:
-        del sys.modules[name]
-        raise
-    return module
-"""
-
-
-def _load_extension(root: Path, name: str):
-    namespace: dict = {}
-    exec(LOAD_EXTENSION, namespace)
-    return namespace["load_extension"](root, name)
-
-
-def _run_python(code: str, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-c", code, *args],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
 
 
 @pytest.fixture(scope="session")
@@ -64,10 +27,8 @@ def bpy():
 
 @pytest.fixture(scope="session")
 def extension(bpy):
-    module = _load_extension(ROOT, EXT_NAME)
-    yield module
-    for name in [n for n in sys.modules if n == EXT_NAME or n.startswith(EXT_NAME + ".")]:
-        del sys.modules[name]
+    yield load_extension(EXT_NAME)
+    unload_extension(EXT_NAME)
 
 
 # The types whose properties an add-on typically extends (bpy.types.Scene.clipmesh = ...).
@@ -173,7 +134,7 @@ def test_blender_side_does_not_import_torch(bpy):
         "print('torch' in sys.modules)\n"
         "ext.unregister()\n"
     )
-    result = _run_python(code, str(ROOT), EXT_NAME)
+    result = run_python(code, str(ROOT), EXT_NAME)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines()[-1] == "False", (
         "registering the extension imported torch\n" + result.stdout + result.stderr
@@ -186,7 +147,7 @@ def test_engine_geometry_imports_neither_torch_nor_bpy():
         "import clipmesh, clipmesh.geometry\n"
         "print(sorted(m for m in ('torch', 'bpy') if m in sys.modules))\n"
     )
-    result = _run_python(code)
+    result = run_python(code)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines()[-1] == "[]", result.stdout + result.stderr
 

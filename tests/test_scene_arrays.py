@@ -5,34 +5,13 @@ mathutils products, ``polygon.area``), not the ``foreach_get`` path under test.
 """
 
 import importlib
-import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from extension import LOAD_EXTENSION, ROOT, load_extension, run_python, unload_extension
 
-ROOT = Path(__file__).resolve().parents[1]
 # Not test_addon's name, so that the two test modules never share (or delete) a module.
 EXT_NAME = "clipmesh_extension_scene_arrays_test"
-
-LOAD_EXTENSION = """
-import importlib.util, sys
-from pathlib import Path
-
-def load_extension(root, name):
-    spec = importlib.util.spec_from_file_location(
-        name, Path(root) / "__init__.py", submodule_search_locations=[str(root)]
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    try:
-        spec.loader.exec_module(module)
-    except BaseException:
-        del sys.modules[name]
-        raise
-    return module
-"""
 
 
 @pytest.fixture(scope="module")
@@ -44,12 +23,8 @@ def bpy():
 
 @pytest.fixture(scope="module")
 def extension(bpy):
-    namespace: dict = {}
-    exec(LOAD_EXTENSION, namespace)
-    module = namespace["load_extension"](ROOT, EXT_NAME)
-    yield module
-    for name in [n for n in sys.modules if n == EXT_NAME or n.startswith(EXT_NAME + ".")]:
-        del sys.modules[name]
+    yield load_extension(EXT_NAME)
+    unload_extension(EXT_NAME)
 
 
 @pytest.fixture(scope="module")
@@ -286,12 +261,6 @@ def test_scene_arrays_and_operator_do_not_import_torch():
         "    ext.unregister()\n"
         "print('torch' in sys.modules)\n"
     )
-    result = subprocess.run(
-        [sys.executable, "-c", code, str(ROOT), EXT_NAME],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
+    result = run_python(code, str(ROOT), EXT_NAME)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines()[-1] == "False", result.stdout + result.stderr
