@@ -5,15 +5,18 @@ arrays, and the worker session: the child process that runs the engine (``clipme
 ``bpy.app.timers`` callback that applies its updates to the scene.
 """
 
+from . import properties
 from .registration import register_classes, unregister_classes
 
 # The bpy classes this package owns, registered in this order and unregistered in reverse.
-classes = ()
+classes = (*properties.classes,)
 
 
 def register():
     register_classes(classes)
+    properties.attach()
 
 
 def unregister():
+    properties.detach()
     unregister_classes(classes)

@@ -5,12 +5,16 @@ tower, open_clip's own tokenizer) with 32-d embeddings and 32^2 inputs: a forwar
 milliseconds on a CPU. ``make_tiny_guidance(seed)`` wraps it (or an ensemble of several seeds)
 in ``ClipGuidance``. The architecture is registered with open_clip under ``TINY_MODEL_NAME``,
 so ``ModelSpec(TINY_MODEL_NAME, pretrained=path)`` loads it like any other model.
+``write_tiny_model_dir(folder)`` saves one as an open_clip ``local-dir:`` folder (config +
+safetensors), which another process (the worker) loads by name with no test code:
+``python tests/tiny_clip.py FOLDER [SEED]`` does it from the command line.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -69,3 +73,21 @@ def make_tiny_guidance(seed: int | Sequence[int] = 0, device: str = "cpu") -> Cl
     return ClipGuidance.from_models(
         [model for model, _ in built], [tokenizer for _, tokenizer in built], device=device
     )
+
+
+def write_tiny_model_dir(folder: str | Path, seed: int = 0) -> str:
+    """Save a tiny model as an open_clip ``local-dir:`` folder; the model name to load it by."""
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    model, _ = make_tiny_clip(seed)
+    config = {"model_cfg": TINY_CONFIG, "preprocess_cfg": {}}
+    (folder / "open_clip_config.json").write_text(json.dumps(config))
+    state = {k: v.contiguous() for k, v in model.state_dict().items()}
+    save_file(state, str(folder / "open_clip_model.safetensors"))
+    return f"local-dir:{folder}"
+
+
+if __name__ == "__main__":
+    print(write_tiny_model_dir(sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 0))

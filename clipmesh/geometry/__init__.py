@@ -1,15 +1,12 @@
 """Geometry: mesh validation and triangulation, Loop subdivision and the Loop limit surface.
 
-``LimitSurface`` imports torch; everything else here is numpy and scipy only.
+Meshes, validation and the primitives are numpy only, so the Blender side (whose Python has
+numpy but not necessarily scipy or torch) may use them; the Loop operators (scipy) and
+``LimitSurface`` (torch) are imported on first use.
 """
 
-from .loop import (
-    limit_matrix,
-    loop_subdivide,
-    midpoint_matrix,
-    subdivision_matrix,
-    tangent_matrices,
-)
+import importlib
+
 from .mesh import Triangulation, triangulate, triangulate_loops, validate_mesh
 from .primitives import TriangleMesh, grid, icosahedron, uv_sphere
 from .topology import MeshError, Topology
@@ -34,11 +31,18 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    # LimitSurface needs torch: import it only when asked for, so that numpy-only users of this
-    # package (the Blender side) never pay for torch.
-    if name == "LimitSurface":
-        from .limit_surface import LimitSurface
+# Names whose modules need scipy (loop) or torch (limit_surface), by module.
+_LAZY = {
+    "LimitSurface": "limit_surface",
+    "limit_matrix": "loop",
+    "loop_subdivide": "loop",
+    "midpoint_matrix": "loop",
+    "subdivision_matrix": "loop",
+    "tangent_matrices": "loop",
+}
 
-        return LimitSurface
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

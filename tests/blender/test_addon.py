@@ -19,13 +19,6 @@ EXT_NAME = "clipmesh_extension_under_test"
 
 
 @pytest.fixture(scope="session")
-def bpy():
-    import bpy  # a test dependency (pyproject.toml): missing it is a failure, not a skip
-
-    return bpy
-
-
-@pytest.fixture(scope="session")
 def extension(bpy):
     yield load_extension(EXT_NAME)
     unload_extension(EXT_NAME)
@@ -80,31 +73,18 @@ def test_register_unregister_twice_leaves_blender_as_it_was(bpy, extension):
 
 
 @pytest.mark.blender
-def test_registers_its_classes_and_removes_them_again(bpy, extension, monkeypatch):
-    # The tuples are empty for now; put a class in each to check that they are really used.
-    class CLIPMESH_PG_test_settings(bpy.types.PropertyGroup):
-        pass
-
-    class CLIPMESH_OT_test_noop(bpy.types.Operator):
-        bl_idname = "clipmesh.test_noop"
-        bl_label = "No-op (test)"
-
-        def execute(self, context):
-            return {"FINISHED"}
-
-    monkeypatch.setattr(extension.clipmesh_addon, "classes", (CLIPMESH_PG_test_settings,))
-    monkeypatch.setattr(extension.operators, "classes", (CLIPMESH_OT_test_noop,))
+def test_registers_its_classes_and_removes_them_again(bpy, extension):
+    classes = [*extension.clipmesh_addon.classes, *extension.operators.classes]
+    assert classes
     before = _blender_state(bpy)
     extension.register()
     try:
-        # Property groups do not show in bpy.types; is_registered covers both.
-        assert CLIPMESH_PG_test_settings.is_registered
-        assert CLIPMESH_OT_test_noop.is_registered
-        assert "CLIPMESH_OT_test_noop" in dir(bpy.types)
+        # Property groups do not show in bpy.types; is_registered covers every kind.
+        assert all(cls.is_registered for cls in classes)
+        assert hasattr(bpy.types.Scene, "clipmesh") and hasattr(bpy.types.Object, "clipmesh")
     finally:
         extension.unregister()
-    assert not CLIPMESH_PG_test_settings.is_registered
-    assert not CLIPMESH_OT_test_noop.is_registered
+    assert not any(cls.is_registered for cls in classes)
     assert _blender_state(bpy) == before
 
 
@@ -142,10 +122,13 @@ def test_blender_side_does_not_import_torch(bpy):
 
 
 def test_engine_geometry_imports_neither_torch_nor_bpy():
+    # Blender's own Python has numpy but neither scipy nor torch: the template sphere, mesh
+    # validation and the worker messages must work there.
     code = (
         "import sys\n"
-        "import clipmesh, clipmesh.geometry\n"
-        "print(sorted(m for m in ('torch', 'bpy') if m in sys.modules))\n"
+        "import clipmesh, clipmesh.geometry, clipmesh.worker.messages\n"
+        "clipmesh.geometry.uv_sphere(); clipmesh.geometry.validate_mesh\n"
+        "print(sorted(m for m in ('torch', 'bpy', 'scipy') if m in sys.modules))\n"
     )
     result = run_python(code)
     assert result.returncode == 0, result.stderr

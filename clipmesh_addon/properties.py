@@ -1,0 +1,113 @@
+"""The settings a user edits: per scene (the run) and per object (its part in the run).
+
+``bpy.types.Scene.clipmesh`` holds :class:`CLIPMESH_PG_settings`, ``bpy.types.Object.clipmesh``
+holds :class:`CLIPMESH_PG_object`. They are saved with the .blend; the worker never sees them,
+only the start message built from them (``session.start_request``).
+"""
+
+from __future__ import annotations
+
+import bpy
+from bpy.props import (
+    BoolProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
+
+# Values follow the engine's presets (clipmesh/optim/config.py); "custom" sends the fields.
+PRESET_ITEMS = [
+    ("draft", "Draft", "A first look in minutes on a CPU: 300 iterations, 4 views of 224 px"),
+    ("standard", "Standard", "Most of the quality: 2000 iterations, 16 views of 384 px"),
+    ("paper", "Paper", "The paper's run: 5000 iterations, 25 views of 512 px (a GPU)"),
+    ("custom", "Custom", "The iterations, views and resolutions set below"),
+]
+DEVICE_ITEMS = [
+    ("auto", "Auto", "CUDA, then Apple Metal (MPS), then the CPU"),
+    ("cuda", "CUDA", "An NVIDIA GPU"),
+    ("mps", "MPS", "Apple Metal"),
+    ("cpu", "CPU", "The processor (slow, but always there)"),
+]
+ROLE_ITEMS = [
+    ("OPTIMIZE", "Optimize", "Shape and maps are generated from the prompt"),
+    ("FROZEN", "Frozen", "Stays as it is and gives the others context"),
+]
+
+
+class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
+    """The run: prompt, schedule, model, prior, device, preview."""
+
+    prompt: StringProperty(name="Prompt", description="What to generate", default="")
+    preset: EnumProperty(name="Preset", items=PRESET_ITEMS, default="draft")
+    iterations: IntProperty(name="Iterations", default=300, min=1, soft_max=10000)
+    batch: IntProperty(name="Views", description="Views rendered per iteration", default=4, min=1)
+    render_res: IntProperty(
+        name="Render Size", description="Side of each view in pixels", default=224, min=32
+    )
+    texture_res: IntProperty(
+        name="Texture Size", description="Side of the generated maps in pixels", default=256, min=8
+    )
+    clip_model: StringProperty(
+        name="CLIP Model",
+        description="An open_clip model name, an hf-hub:org/repo or local-dir:/path name",
+        default="ViT-B-32",
+    )
+    clip_tag: StringProperty(
+        name="Pretrained",
+        description="open_clip pretrained tag or a local weights file (empty: none needed)",
+        default="openai",
+    )
+    use_prior: BoolProperty(
+        name="Diffusion Prior",
+        description="Add the diffusion prior's loss (needs a prior checkpoint)",
+        default=False,
+    )
+    prior_checkpoint: StringProperty(
+        name="Prior Weights", description="The prior's checkpoint file", subtype="FILE_PATH"
+    )
+    prior_weight: FloatProperty(name="Prior Weight", default=0.33, min=0.0, soft_max=2.0)
+    seed: IntProperty(name="Seed", default=0, min=0)
+    device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
+    preview_every: IntProperty(
+        name="Preview Every",
+        description="Iterations between viewport updates",
+        default=10,
+        min=1,
+    )
+
+
+class CLIPMESH_PG_object(bpy.types.PropertyGroup):
+    """One object's part in a run, and what a run left on it."""
+
+    role: EnumProperty(name="Role", items=ROLE_ITEMS, default="OPTIMIZE")
+    train_shape: BoolProperty(name="Shape", description="Optimize the vertices", default=True)
+    train_texture: BoolProperty(name="Texture", description="Optimize the albedo", default=True)
+    train_normal: BoolProperty(name="Normal Map", description="Optimize the normals", default=True)
+    level: IntProperty(
+        name="Subdivision",
+        description="Limit-surface level of the rendered mesh (0: as many vertices as the input)",
+        default=0,
+        min=0,
+        max=3,
+    )
+    prompt: StringProperty(
+        name="Own Prompt", description="A prompt for this object alone (optional)", default=""
+    )
+    # Set by a run: the user's mesh before it, kept with a fake user so that it survives saving.
+    original_mesh: PointerProperty(type=bpy.types.Mesh, name="Original Mesh")
+
+
+classes = (CLIPMESH_PG_settings, CLIPMESH_PG_object)
+
+
+def attach() -> None:
+    """Give scenes and objects their settings (after the classes are registered)."""
+    bpy.types.Scene.clipmesh = PointerProperty(type=CLIPMESH_PG_settings)
+    bpy.types.Object.clipmesh = PointerProperty(type=CLIPMESH_PG_object)
+
+
+def detach() -> None:
+    del bpy.types.Object.clipmesh
+    del bpy.types.Scene.clipmesh

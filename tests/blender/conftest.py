@@ -1,0 +1,46 @@
+"""Fixtures of the Blender-side tests.
+
+Everything under tests/blender/ runs with any bpy module the manifest promises (Blender 5.0 in
+the main environment, 4.2 LTS in its own; see the Makefile), so these tests import neither torch
+nor open_clip. Where they need the engine they start the worker with ``worker_python``: the
+main environment's interpreter, named by ``CLIPMESH_TEST_WORKER_PYTHON`` when the tests run
+under another one.
+"""
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+TESTS = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def bpy():
+    import bpy  # a test dependency (pyproject.toml): missing it is a failure, not a skip
+
+    return bpy
+
+
+@pytest.fixture(scope="session")
+def worker_python() -> str:
+    """The interpreter that has the engine's dependencies (torch, open_clip)."""
+    return os.environ.get("CLIPMESH_TEST_WORKER_PYTHON", sys.executable)
+
+
+@pytest.fixture(scope="session")
+def tiny_model(worker_python, tmp_path_factory) -> str:
+    """The open_clip name (``local-dir:...``) of a tiny random CLIP saved to disk, written by the
+    worker's interpreter (this one may lack torch)."""
+    folder = tmp_path_factory.mktemp("tiny-clip")
+    result = subprocess.run(
+        [worker_python, str(TESTS / "tiny_clip.py"), str(folder)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr
+    return result.stdout.strip().splitlines()[-1]
