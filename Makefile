@@ -5,7 +5,30 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test lint bench clean
+# The manifest promises Blender 4.2 LTS and later, so the Blender-side tests (tests/blender/) also
+# run against the bpy 4.2 module, in an environment of their own: bpy 4.2, pytest and numpy,
+# nothing heavy. The engine those tests start as a worker runs from .venv.
+VENV42 := .venv-blender42
+PY42 := $(VENV42)/bin/python
+STAMP42 := $(VENV42)/.installed
+# The same pytest as the test extra in pyproject.toml, so both suites run under one pytest.
+PYTEST_PIN = $(shell grep -o '"pytest==[^"]*"' pyproject.toml | tr -d '"')
+# bpy 4.2's wheel asks for numpy, cython, requests and zstandard, unpinned; Blender 4.2 itself
+# ships numpy 1.26.4, which is also the engine's pin.
+BLENDER42_PINS := bpy==4.2.0 numpy==1.26.4
+
+# The installable extension zip, built by Blender's own `extension build` (blender_ext.py ships in
+# the bpy wheel and runs with plain Python); the manifest's [build] section picks the files.
+DIST := dist
+# Prints the path of blender_ext.py and of Blender's list of valid tags in the bpy module of the
+# interpreter that runs it; found without importing bpy (quick, and the version folder differs:
+# bpy/4.2/..., bpy/5.0/...).
+BLENDER_SCRIPTS := import importlib.util, pathlib; \
+  bpy = pathlib.Path(importlib.util.find_spec("bpy").submodule_search_locations[0]); \
+  scripts = sorted(bpy.glob("*/scripts"))[-1]; \
+  print(scripts / "addons_core/bl_pkg/cli/blender_ext.py", scripts / "modules/_bpy_internal/extensions/tags.py")
+
+.PHONY: setup test test-blender42 lint bench extension clean
 
 setup: $(STAMP)
 
@@ -19,6 +42,25 @@ $(STAMP): pyproject.toml
 test: $(STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest
+	$(MAKE) --no-print-directory test-blender42
+
+$(STAMP42): pyproject.toml
+	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11 or run 'make PYTHON=/path/to/python3.11'"; exit 1; }
+	test -x $(PY42) || $(PYTHON) -m venv $(VENV42)
+	@test -n "$(PYTEST_PIN)" || { echo "error: no \"pytest==...\" pin found in pyproject.toml"; exit 1; }
+	$(PY42) -m pip install --quiet --disable-pip-version-check $(BLENDER42_PINS) $(PYTEST_PIN)
+	touch $(STAMP42)
+
+# pytest finds the repository's pyproject.toml (markers, --strict-markers) from tests/blender.
+test-blender42: $(STAMP42) $(STAMP)
+	CLIPMESH_TEST_WORKER_PYTHON=$(abspath $(PY)) $(PY42) -m pytest tests/blender
+
+# Order-only: an existing .venv is enough (no reinstall, so no network, when pyproject.toml is
+# newer than the stamp).
+extension: | $(STAMP)
+	mkdir -p $(DIST)
+	set -- $$($(PY) -c '$(BLENDER_SCRIPTS)') && \
+	  $(PY) "$$1" build --source-dir . --output-dir $(DIST) --valid-tags "$$2"
 
 lint: $(STAMP)
 	$(PY) -m ruff check .
@@ -28,4 +70,4 @@ bench: $(STAMP)
 	$(PY) -m clipmesh.bench subdivision --json
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(VENV42) build $(DIST) *.egg-info .pytest_cache .ruff_cache

@@ -5,18 +5,22 @@ arrays, and the worker session: the child process that runs the engine (``clipme
 ``bpy.app.timers`` callback that applies its updates to the scene.
 """
 
-from . import properties
+from . import lifecycle, preferences, properties, ui
 from .registration import register_classes, unregister_classes
 
 # The bpy classes this package owns, registered in this order and unregistered in reverse.
-classes = (*properties.classes,)
+classes = (*properties.classes, *preferences.classes, *ui.classes)
 
 
 def register():
     register_classes(classes)
     properties.attach()
+    ui.register()
+    lifecycle.register()
 
 
 def unregister():
+    lifecycle.unregister()  # first: the worker must not outlive the add-on
+    ui.unregister()
     properties.detach()
     unregister_classes(classes)

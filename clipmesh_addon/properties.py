@@ -17,13 +17,24 @@ from bpy.props import (
     StringProperty,
 )
 
-# Values follow the engine's presets (clipmesh/optim/config.py); "custom" sends the fields.
+from ..clipmesh.optim.config import PRESETS, Config
+
+# The engine's presets (clipmesh/optim/config.py); choosing one fills in the schedule fields.
 PRESET_ITEMS = [
-    ("draft", "Draft", "A first look in minutes on a CPU: 300 iterations, 4 views of 224 px"),
-    ("standard", "Standard", "Most of the quality: 2000 iterations, 16 views of 384 px"),
-    ("paper", "Paper", "The paper's run: 5000 iterations, 25 views of 512 px (a GPU)"),
-    ("custom", "Custom", "The iterations, views and resolutions set below"),
+    ("draft", "Draft", "A first look in minutes on a CPU"),
+    ("standard", "Standard", "Most of the paper's quality in under half its time"),
+    ("paper", "Paper", "The paper's reference run (a GPU)"),
 ]
+# The schedule fields the panel shows, as named in the engine's Config.
+SCHEDULE_FIELDS = ("iterations", "batch", "render_res", "texture_res")
+
+
+def _apply_preset(settings, _context) -> None:
+    values = {**Config().to_dict(), **PRESETS[settings.preset]}
+    for name in SCHEDULE_FIELDS:
+        setattr(settings, name, values[name])
+
+
 DEVICE_ITEMS = [
     ("auto", "Auto", "CUDA, then Apple Metal (MPS), then the CPU"),
     ("cuda", "CUDA", "An NVIDIA GPU"),
@@ -40,7 +51,13 @@ class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
     """The run: prompt, schedule, model, prior, device, preview."""
 
     prompt: StringProperty(name="Prompt", description="What to generate", default="")
-    preset: EnumProperty(name="Preset", items=PRESET_ITEMS, default="draft")
+    preset: EnumProperty(
+        name="Preset",
+        description="Fills in the schedule below; also sets what the panel does not show",
+        items=PRESET_ITEMS,
+        default="draft",
+        update=_apply_preset,
+    )
     iterations: IntProperty(name="Iterations", default=300, min=1, soft_max=10000)
     batch: IntProperty(name="Views", description="Views rendered per iteration", default=4, min=1)
     render_res: IntProperty(

@@ -6,10 +6,18 @@ process.
 """
 
 from ..clipmesh_addon.registration import register_classes, unregister_classes
+from . import generate, install_dependencies
 from .add_template import CLIPMESH_OT_add_template
+from .check_worker import CLIPMESH_OT_check_worker
+from .install_dependencies import CLIPMESH_OT_install_dependencies
 
 # The bpy classes this package owns, registered in this order and unregistered in reverse.
-classes = (CLIPMESH_OT_add_template,)
+classes = (
+    CLIPMESH_OT_add_template,
+    CLIPMESH_OT_check_worker,
+    CLIPMESH_OT_install_dependencies,
+    *generate.classes,
+)
 
 
 def register():
@@ -17,4 +25,5 @@ def register():
 
 
 def unregister():
+    install_dependencies.cancel_install()  # a pip left running would outlive the extension
     unregister_classes(classes)

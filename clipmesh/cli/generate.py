@@ -12,8 +12,8 @@ from pathlib import Path
 
 from ..geometry import triangulate_loops
 from ..io import read_obj
-from ..io.export import write_json, write_object, write_preview_grid
-from ..optim.config import PRESETS, Config, preset
+from ..io.export import write_json, write_objects, write_preview_grid
+from ..optim.config import PRESETS, Config, parse_clip_spec, preset
 from ..scene import Scene, SceneObject, template_sphere
 
 log = logging.getLogger("clipmesh")
@@ -102,7 +102,7 @@ def add_parser(subparsers) -> None:
     parser.set_defaults(run=run)
 
 
-def _config_from_args(args: argparse.Namespace) -> Config:
+def config_from_args(args: argparse.Namespace) -> Config:
     overrides = {}
     for name in (*INT_OPTIONS, "device", "prior_checkpoint", "prior_model", "prior_steps"):
         if getattr(args, name) is not None:
@@ -118,15 +118,6 @@ def _config_from_args(args: argparse.Namespace) -> Config:
         if getattr(args, flag):
             overrides[switch] = False
     return preset(args.preset, **overrides)
-
-
-def parse_clip_spec(spec: str) -> tuple[str, str | None]:
-    """'NAME[:TAG]' -> (name, tag). open_clip's own 'hf-hub:' and 'local-dir:' names hold a
-    colon and carry their weights: they have no tag."""
-    if spec.startswith(("hf-hub:", "local-dir:")):
-        return spec, None
-    name, _, tag = spec.partition(":")
-    return name, tag or None
 
 
 def _load_object(path: Path, frozen: bool) -> SceneObject:
@@ -173,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
         out, prompt = args.out, args.prompt
         meshes = [str(p.resolve()) for p in args.mesh]
         frozen = [str(p.resolve()) for p in args.frozen]
-        config = _config_from_args(args)
+        config = config_from_args(args)
         out.mkdir(parents=True, exist_ok=True)
         write_json(
             out / RUN_FILE,
@@ -217,18 +208,7 @@ def run(args: argparse.Namespace) -> int:
         for bar in bars:
             bar.close()
 
-    for obj in result.objects:
-        write_object(
-            out,
-            obj.name,
-            obj.vertices,
-            obj.faces,
-            obj.uvs,
-            obj.uv_faces,
-            obj.albedo,
-            obj.normal_map,
-            obj.normals,
-        )
+    write_objects(out, result.objects)
     centre, radius = scene.bounding_sphere()
     images = render_result(scene, result.objects, orbit_cameras(centre, radius, 8))
     write_preview_grid(out / "preview.png", images.numpy(), columns=4)

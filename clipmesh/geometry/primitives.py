@@ -6,7 +6,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TriangleMesh", "grid", "icosahedron", "uv_sphere"]
+__all__ = [
+    "TriangleMesh",
+    "cone",
+    "cube",
+    "cylinder",
+    "grid",
+    "icosahedron",
+    "pyramid",
+    "torus",
+    "uv_sphere",
+]
 
 
 @dataclass(frozen=True)
@@ -130,3 +140,182 @@ def grid(nx: int = 4, ny: int = 3, size: float = 1.0) -> TriangleMesh:
     faces = np.vstack([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
     uvs = (vertices[:, :2] - vertices[:, :2].min(0)) / size
     return TriangleMesh(vertices, faces.astype(np.int64), uvs, faces.astype(np.int64))
+
+
+# --------------------------------------------------------------------------------------------
+# Closed primitives for the shapes-and-colours model and the end-to-end tests (cube, cylinder,
+# cone, torus, pyramid). Each is built from parametric quad patches (one UV tile each in a
+# grid atlas) that are welded along shared edges by position; a patch edge that collapses to
+# a point (a cone's apex, a cap's centre) leaves degenerate triangles behind, which are
+# dropped, so the result is a closed, consistently oriented manifold.
+
+
+def _patch(surface, nu: int, nv: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sample ``surface(u, v)`` on an (nu+1) x (nv+1) grid of [0,1]^2.
+
+    Returns points [(nu+1)(nv+1),3], their (u, v) [.,2], and triangles [2 nu nv,3] ordered so
+    that a surface whose (d/du x d/dv) points outward is counter-clockwise from outside.
+    """
+    u, v = np.meshgrid(np.linspace(0, 1, nu + 1), np.linspace(0, 1, nv + 1), indexing="xy")
+    points = np.asarray(surface(u.reshape(-1), v.reshape(-1)), dtype=np.float64).T
+    uv = np.stack([u.reshape(-1), v.reshape(-1)], axis=1)
+    j, i = np.meshgrid(np.arange(nv), np.arange(nu), indexing="ij")
+    a = (j * (nu + 1) + i).reshape(-1)
+    b, c, d = a + 1, a + nu + 2, a + nu + 1
+    tris = np.vstack([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    return points, uv, tris
+
+
+def _weld(patches: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> TriangleMesh:
+    """Join patches into one mesh: equal positions become one vertex; each patch gets its own
+    tile of a square grid UV atlas (so UV seams run along patch edges)."""
+    tiles = int(np.ceil(np.sqrt(len(patches))))
+    points, uvs, tris, offset = [], [], [], 0
+    for k, (p, uv, t) in enumerate(patches):
+        tile = np.array([k % tiles, k // tiles], dtype=np.float64)
+        # A small margin inside each tile keeps bilinear lookups from bleeding across tiles.
+        uvs.append((tile + 0.02 + 0.96 * uv) / tiles)
+        points.append(p)
+        tris.append(t + offset)
+        offset += len(p)
+    points, uvs, tris = np.vstack(points), np.vstack(uvs), np.vstack(tris)
+    # Rounding before np.unique: points computed by different patches (cos(2 pi) against
+    # cos(0), say) agree to ~1e-15 but not bit for bit.
+    key = np.round(points, 9) + 0.0  # + 0.0 turns -0.0 into 0.0
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    faces = inverse[tris]
+    keep = (
+        (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
+    )
+    return TriangleMesh(
+        points[first], faces[keep].astype(np.int64), uvs, tris[keep].astype(np.int64)
+    )
+
+
+def _square_faces(half: float, n: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The six n x n faces of the cube [-half, half]^3, each with outward d/du x d/dv."""
+    patches = []
+    for axis in range(3):
+        for sign in (-1.0, 1.0):
+            # (e1, e2, normal) right-handed times sign: e1 x e2 = sign * e_axis.
+            e1, e2 = np.eye(3)[(axis + 1) % 3], np.eye(3)[(axis + 2) % 3]
+            if sign < 0:
+                e1, e2 = e2, e1
+            normal = sign * np.eye(3)[axis]
+
+            def surface(u, v, e1=e1, e2=e2, normal=normal):
+                s, t = (2 * u - 1) * half, (2 * v - 1) * half
+                return (s[:, None] * e1 + t[:, None] * e2 + half * normal).T
+
+            patches.append(_patch(surface, n, n))
+    return patches
+
+
+def cube(size: float = 2.0, subdivisions: int = 8) -> TriangleMesh:
+    """The axis-aligned cube of edge ``size`` around the origin, each face an n x n grid.
+
+    Fine faces keep smooth (area-weighted) vertex normals bent only within one grid cell of
+    each edge, so a smooth-shaded render still looks like a cube; 8 gives 386 vertices.
+    """
+    if subdivisions < 1:
+        raise ValueError("a cube needs at least 1 subdivision per face")
+    return _weld(_square_faces(size / 2, subdivisions))
+
+
+def _disc(z: float, radius: float, segments: int, rings: int, up: bool):
+    """A disc at height z, outward normal +Z (up) or -Z, its centre a collapsed patch edge."""
+
+    def surface(u, v):
+        phi = 2 * np.pi * (u if up else 1 - u)
+        r = radius * (1 - v)
+        return np.stack([r * np.cos(phi), r * np.sin(phi), np.full_like(u, z)])
+
+    return _patch(surface, segments, rings)
+
+
+def cylinder(
+    radius: float = 1.0,
+    height: float = 2.0,
+    segments: int = 32,
+    rows: int = 8,
+    cap_rings: int = 4,
+) -> TriangleMesh:
+    """A closed cylinder around the Z axis, centred at the origin, with flat capped ends."""
+    if segments < 3 or rows < 1 or cap_rings < 1:
+        raise ValueError("a cylinder needs >= 3 segments, >= 1 row and >= 1 cap ring")
+    h = height / 2
+
+    def side(u, v):
+        phi = 2 * np.pi * u
+        return np.stack([radius * np.cos(phi), radius * np.sin(phi), -h + height * v])
+
+    return _weld(
+        [
+            _patch(side, segments, rows),
+            _disc(h, radius, segments, cap_rings, up=True),
+            _disc(-h, radius, segments, cap_rings, up=False),
+        ]
+    )
+
+
+def cone(
+    radius: float = 1.0,
+    height: float = 2.0,
+    segments: int = 32,
+    rows: int = 8,
+    cap_rings: int = 4,
+) -> TriangleMesh:
+    """A closed cone around the Z axis: base disc at z = -height/2, apex at +height/2."""
+    if segments < 3 or rows < 1 or cap_rings < 1:
+        raise ValueError("a cone needs >= 3 segments, >= 1 row and >= 1 cap ring")
+    h = height / 2
+
+    def side(u, v):
+        phi = 2 * np.pi * u
+        r = radius * (1 - v)
+        return np.stack([r * np.cos(phi), r * np.sin(phi), -h + height * v])
+
+    return _weld([_patch(side, segments, rows), _disc(-h, radius, segments, cap_rings, up=False)])
+
+
+def torus(
+    major_radius: float = 0.7, minor_radius: float = 0.3, segments: int = 32, sides: int = 16
+) -> TriangleMesh:
+    """A torus around the Z axis (outer radius major + minor, 1 by default), centred at 0."""
+    if segments < 3 or sides < 3 or not 0 < minor_radius < major_radius:
+        raise ValueError("a torus needs >= 3 segments and sides and 0 < minor < major radius")
+
+    def surface(u, v):
+        phi, theta = 2 * np.pi * u, 2 * np.pi * v
+        ring = major_radius + minor_radius * np.cos(theta)
+        return np.stack([ring * np.cos(phi), ring * np.sin(phi), minor_radius * np.sin(theta)])
+
+    return _weld([_patch(surface, segments, sides)])
+
+
+def pyramid(base: float = 2.0, height: float = 2.0, subdivisions: int = 6) -> TriangleMesh:
+    """A square pyramid: base [-base/2, base/2]^2 at z = -height/2, apex (0, 0, height/2).
+
+    Each side is a patch whose top edge collapses into the apex; the base an n x n grid.
+    """
+    if subdivisions < 1:
+        raise ValueError("a pyramid needs at least 1 subdivision per face")
+    b, h = base / 2, height / 2
+    corners = np.array([[-b, -b], [b, -b], [b, b], [-b, b]])
+    patches = []
+    for k in range(4):
+        p0, p1 = corners[k], corners[(k + 1) % 4]  # counter-clockwise seen from above
+
+        def side(u, v, p0=p0, p1=p1):
+            edge = p0[:, None] * (1 - u) + p1[:, None] * u  # [2, N] along the base edge
+            xy = edge * (1 - v)
+            return np.vstack([xy, -h + height * v])
+
+        patches.append(_patch(side, subdivisions, subdivisions))
+
+    def bottom(u, v):  # seen from below: u along -x... d/du x d/dv = -Z
+        return np.stack([b - 2 * b * u, -b + 2 * b * v, np.full_like(u, -h)])
+
+    patches.append(_patch(bottom, subdivisions, subdivisions))
+    return _weld(patches)

@@ -41,6 +41,8 @@ from huggingface_hub.file_download import repo_folder_name
 from open_clip.constants import HF_CONFIG_NAME, HF_SAFE_WEIGHTS_NAME, HF_WEIGHTS_NAME
 from torch import Tensor, nn
 
+from .shipped import shipped_model_dir
+
 __all__ = [
     "ClipGuidance",
     "ModelEntry",
@@ -74,10 +76,12 @@ class ModelSpec:
 
     ``name``: an open_clip model name (``open_clip.list_models()``; ``ViT-B/32`` is accepted
     for ``ViT-B-32``), or an ``hf-hub:org/repo`` / ``local-dir:/path`` name as open_clip takes
-    them. ``pretrained``: an open_clip pretrained tag (``open_clip.list_pretrained_tags_by_model
-    (name)``), a path to a local weights file (.pt / .pth / .bin / .safetensors), or None for
-    random weights (tests, timing). Ignored for ``hf-hub:`` / ``local-dir:`` names, which carry
-    their weights.
+    them, or the name of a model shipped with the project (``offline-shapes``,
+    ``offline-shapes-eval``: clipmesh/guidance/shipped.py). ``pretrained``: an open_clip
+    pretrained tag (``open_clip.list_pretrained_tags_by_model(name)``), a path to a local
+    weights file (.pt / .pth / .bin / .safetensors), or None for random weights (tests,
+    timing). Ignored for ``hf-hub:`` / ``local-dir:`` names and shipped
+    models, which carry their weights.
 
     A local file gets the named architecture's config as it is and open_clip's default
     preprocessing: a file of weights trained with QuickGELU (the OpenAI ones) needs the
@@ -352,6 +356,9 @@ def _resolve(
     spec: ModelSpec, cache_dir: str | os.PathLike[str] | None, offline: bool | None
 ) -> _Resolved:
     """Turn a spec into open_clip arguments with local weights; fetch them if allowed."""
+    # A shipped model's name (clipmesh/guidance/shipped.py) is its local-dir: folder.
+    if (shipped := shipped_model_dir(spec.name)) is not None:
+        return _Resolved(f"local-dir:{shipped}", None, {})
     if spec.name.startswith("local-dir:"):
         return _Resolved(spec.name, None, {})
     if spec.name.startswith("hf-hub:"):

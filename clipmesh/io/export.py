@@ -52,6 +52,7 @@ __all__ = [
     "to_uint8",
     "write_json",
     "write_object",
+    "write_objects",
     "write_png",
     "write_preview_grid",
 ]
@@ -228,6 +229,23 @@ def write_object(
     )
     log.debug("wrote %s", ", ".join(str(p) for p in paths.values()))
     return paths
+
+
+def write_objects(folder: str | os.PathLike, objects: Any) -> None:
+    """Write each of a run's objects (``optim.ObjectResult``: its rendered mesh, UVs, maps and
+    normals) with :func:`write_object`."""
+    for obj in objects:
+        write_object(
+            folder,
+            obj.name,
+            obj.vertices,
+            obj.faces,
+            obj.uvs,
+            obj.uv_faces,
+            obj.albedo,
+            obj.normal_map,
+            obj.normals,
+        )
 
 
 def write_preview_grid(path: str | os.PathLike, images: Any, columns: int | None = None) -> Path:

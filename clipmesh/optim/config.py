@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
-__all__ = ["PRESETS", "Config", "preset"]
+__all__ = ["PRESETS", "Config", "parse_clip_spec", "preset"]
 
 
 @dataclass
@@ -124,3 +124,12 @@ def preset(name: str, **overrides) -> Config:
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
     return Config(**{**PRESETS[name], **overrides})
+
+
+def parse_clip_spec(spec: str) -> tuple[str, str | None]:
+    """'NAME[:TAG]' -> a ``clip_models`` entry (name, tag). open_clip's own 'hf-hub:' and
+    'local-dir:' names hold a colon and carry their weights: they have no tag."""
+    if spec.startswith(("hf-hub:", "local-dir:")):
+        return spec, None
+    name, _, tag = spec.partition(":")
+    return name, tag or None

@@ -13,13 +13,15 @@ Blender -> worker
     each, without its arrays). Arrays per object: ``vertices`` [V,3] float64 world space,
     ``faces`` [F,3] int32, optional ``uvs`` [T,2] float32 + ``uv_faces`` [F,3] int32, optional
     ``albedo`` [H,W,4] float32 (row 0 at the top) of a frozen object.
-    ``stop``: no fields. The worker finishes the iteration it is in and sends ``done``.
+    ``stop``: no fields. The run ends at its next update (within ``Preview.every``
+    iterations) and the worker sends ``done``; closing the worker's stdin does the same.
 
 Worker -> Blender (vertices come back in each object's local space, maps in Blender's pixel
 layout, so that applying them is one ``foreach_set`` each)
     ``topology``: ``objects`` (indices of the optimized objects); per object ``faces`` [F,3]
     int32, ``uvs`` [T,2] float32, ``uv_faces`` [F,3] int32 of the rendered mesh. Sent once,
-    before the first ``update``.
+    before the first ``update``. At every report the worker sends ``update`` before
+    ``progress``, so the iteration shown is never ahead of the mesh shown.
     ``progress``: ``iteration``, ``iterations``, ``loss``, ``parts``, ``elapsed_s``, ``eta_s``.
     ``update``: ``iteration``, ``objects``; per object ``vertices`` [N,3] float32 and, every
     ``Preview.maps_every`` updates, ``albedo`` and ``normal`` [h,w,4] float32 pixels.

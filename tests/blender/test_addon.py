@@ -5,6 +5,7 @@ bpy module. The checks on what gets imported run in subprocesses, so that nothin
 session imported earlier can hide an import.
 """
 
+import atexit
 import importlib.util
 import subprocess
 import sys
@@ -41,7 +42,21 @@ def _blender_state(bpy) -> dict:
         name: frozenset(getattr(bpy.types, name).bl_rna.properties.keys())
         for name in EXTENDED_TYPES
     }
-    return {"types": frozenset(dir(bpy.types)), "handlers": handlers, "properties": properties}
+    # Menus and headers extended with append() keep their draw functions here (Blender's own
+    # draw joins the list on the first append, so count only the extension's).
+    ui_draw = {
+        name: sum(
+            f.__module__.startswith(EXT_NAME)
+            for f in getattr(getattr(bpy.types, name).draw, "_draw_funcs", ())
+        )
+        for name in ("STATUSBAR_HT_header", "VIEW3D_MT_add", "VIEW3D_MT_mesh_add")
+    }
+    return {
+        "types": frozenset(dir(bpy.types)),
+        "handlers": handlers,
+        "properties": properties,
+        "ui_draw": ui_draw,
+    }
 
 
 @pytest.mark.blender
@@ -70,6 +85,22 @@ def test_register_unregister_twice_leaves_blender_as_it_was(bpy, extension):
     }
     assert after["handlers"] == before["handlers"]
     assert after["properties"] == before["properties"]
+    assert after["ui_draw"] == before["ui_draw"]
+
+
+@pytest.mark.blender
+def test_atexit_hook_is_taken_back_on_unregister(extension, monkeypatch):
+    # Quitting Blender must end a running worker, so registering adds an atexit hook; it must go
+    # again on unregister. CPython cannot list its atexit callbacks, so watch the calls.
+    hooks = []
+    monkeypatch.setattr(atexit, "register", lambda f, *a, **k: hooks.append(f))
+    monkeypatch.setattr(atexit, "unregister", lambda f: hooks.remove(f))
+    extension.register()
+    assert hooks, "no atexit hook: quitting Blender would leave a running worker behind"
+    extension.unregister()
+    extension.register()
+    extension.unregister()
+    assert hooks == []
 
 
 @pytest.mark.blender
@@ -82,6 +113,7 @@ def test_registers_its_classes_and_removes_them_again(bpy, extension):
         # Property groups do not show in bpy.types; is_registered covers every kind.
         assert all(cls.is_registered for cls in classes)
         assert hasattr(bpy.types.Scene, "clipmesh") and hasattr(bpy.types.Object, "clipmesh")
+        assert _blender_state(bpy)["ui_draw"]["STATUSBAR_HT_header"] == 1
     finally:
         extension.unregister()
     assert not any(cls.is_registered for cls in classes)

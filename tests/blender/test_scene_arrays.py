@@ -178,6 +178,15 @@ def test_mesh_without_faces_raises_with_the_name(bpy, sa, scene):
         sa.object_arrays(obj, bpy.context.evaluated_depsgraph_get())
 
 
+def _node_material(bpy, name):
+    material = bpy.data.materials.new(name)
+    # Blender 4.2 makes new materials without a node tree (5.0 always has one, and deprecates
+    # use_nodes, so it is only set where it is needed).
+    if material.node_tree is None:
+        material.use_nodes = True
+    return material
+
+
 def _principled(material):
     return next(n for n in material.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
 
@@ -191,7 +200,7 @@ def test_base_color_image_is_top_row_first(bpy, sa, scene):
     pixels = np.stack([rows / 10, cols / 10, np.full(rows.shape, 0.5), np.ones(rows.shape)], -1)
     image.pixels.foreach_set(pixels.astype(np.float32).reshape(-1))
     obj = _cube(bpy)
-    material = bpy.data.materials.new("textured")
+    material = _node_material(bpy, "textured")
     obj.data.materials.append(material)
     tex = material.node_tree.nodes.new("ShaderNodeTexImage")
     tex.image = image
@@ -209,7 +218,7 @@ def test_base_color_image_is_top_row_first(bpy, sa, scene):
 def test_base_color_plain_value_and_default(bpy, sa, scene):
     obj = _cube(bpy)
     assert sa.base_color(obj) == (0.8, 0.8, 0.8, 1.0)  # no material
-    material = bpy.data.materials.new("plain")
+    material = _node_material(bpy, "plain")
     _principled(material).inputs["Base Color"].default_value = (0.1, 0.2, 0.3, 1.0)
     obj.data.materials.append(material)
     color = sa.base_color(obj)

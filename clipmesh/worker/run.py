@@ -1,0 +1,463 @@
+"""The worker process: reads ``start`` from stdin, runs ``generate``, streams the results out.
+
+Message flow (types and fields in :mod:`clipmesh.worker.messages`)::
+
+    Blender                          worker
+    start  ------------------------>
+                                     (scene, config; bad input: error "input", exit 2)
+                              <----- log ...                   (the engine's INFO+ records)
+                              <----- topology                  once, before the first update
+                              <----- update                    every Preview.every iterations:
+                              <----- progress                  vertices, maps every maps_every
+    stop (or stdin closed) -------->
+                              <----- done                      full maps, stopped, iterations
+
+A failed run ends with ``error`` instead of ``done`` (a numerical failure first sends its last
+good state as an ``update``). Exit codes: :data:`EXIT_DONE`, :data:`EXIT_ERROR`,
+:data:`EXIT_INPUT`.
+
+Frames travel over the process's original stdout only: :func:`take_std_streams` moves it to a
+private descriptor and points fd 1 at stderr, so a stray ``print`` (ours, a library's, or a
+child process's) lands in the log instead of in the middle of a frame. The engine (torch) is
+imported only once the input has been checked, so input errors come back at once.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import sys
+import threading
+import traceback
+from collections.abc import Iterator, Mapping, Sequence
+from typing import TYPE_CHECKING, Any, BinaryIO
+
+import numpy as np
+
+from ..geometry import MeshError
+from ..optim.config import Config, preset
+from ..protocol import BLENDER_TO_WORKER, MessageReader, ProtocolError, write_message
+from ..scene import Scene, SceneObject
+from . import messages
+from .messages import ObjectSpec, ObjectState, StartRequest
+
+if TYPE_CHECKING:
+    from ..optim.loop import ObjectResult, Progress, Result
+
+__all__ = [
+    "EXIT_DONE",
+    "EXIT_ERROR",
+    "EXIT_INPUT",
+    "Worker",
+    "area_downsample",
+    "config_from_request",
+    "main",
+    "scene_from_request",
+    "take_std_streams",
+]
+
+log = logging.getLogger(__name__)
+
+EXIT_DONE = 0  # ``done`` was sent
+EXIT_ERROR = 1  # ``error`` (offline, numerical, internal) was sent, or Blender went away
+EXIT_INPUT = 2  # ``error`` of kind "input": a bad start message or a malformed frame
+
+#: Side of the constant map that paints an object with one colour.
+_PLAIN_SIZE = 4
+#: Condition number above which an object's matrix_world counts as singular.
+_MAX_CONDITION = 1e10
+
+
+#: ``extra`` of a log record that goes to stderr only, not to Blender as a ``log`` message.
+_LOCAL = {"stderr_only": True}
+
+
+class _Gone(Exception):
+    """Writing to Blender failed: it closed its end of the pipe (or died)."""
+
+
+# --------------------------------------------------------------------------------------------
+# Process plumbing
+
+
+def take_std_streams() -> tuple[BinaryIO, BinaryIO]:
+    """Take the process's stdin and stdout for frames; (frames_in, frames_out), unbuffered.
+
+    Afterwards fd 1 and ``sys.stdout`` write to stderr and fd 0 reads an empty file, so
+    nothing else in the process (libraries, C code, child processes, which inherit fds 0-2
+    but not the private duplicates) can write into the frame stream or read frames meant for
+    the worker.
+    """
+    sys.stdout.flush()
+    frames_in = os.dup(0)
+    frames_out = os.dup(1)
+    if sys.platform == "win32":  # the C runtime would otherwise translate newlines
+        import msvcrt
+
+        for fd in (frames_in, frames_out):
+            msvcrt.setmode(fd, os.O_BINARY)
+    os.dup2(2, 1)
+    null = os.open(os.devnull, os.O_RDONLY)
+    os.dup2(null, 0)
+    os.close(null)
+    sys.stdout = sys.stderr
+    # Raw (unbuffered) files: write_message loops over short writes itself, and a raw reader
+    # holds no lock that a daemon thread blocked in read() could keep at interpreter exit.
+    return os.fdopen(frames_in, "rb", buffering=0), os.fdopen(frames_out, "wb", buffering=0)
+
+
+class _ForwardHandler(logging.Handler):
+    """Sends log records to Blender as ``log`` messages."""
+
+    def __init__(self, worker: Worker) -> None:
+        super().__init__(logging.INFO)
+        self.worker = worker
+        self.setFormatter(logging.Formatter("%(message)s"))
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if getattr(record, "stderr_only", False):
+            return
+        try:
+            self.worker.send("log", {"level": record.levelname, "message": self.format(record)})
+        except Exception:  # a log line must never break the run
+            pass
+
+
+# --------------------------------------------------------------------------------------------
+# Input: the scene and the config of a start message
+
+
+def _fixed_albedo(spec: ObjectSpec) -> np.ndarray | None:
+    """The map of an object whose texture is not optimized: its image where it has UVs to map
+    it with, else its plain colour (the image's mean without one); None: the engine's grey."""
+    if spec.albedo is not None and spec.uvs is not None:
+        return np.asarray(spec.albedo, dtype=np.float64)
+    colour = spec.color
+    if colour is None and spec.albedo is not None:
+        colour = np.asarray(spec.albedo, dtype=np.float64).reshape(-1, 4).mean(axis=0)
+    if colour is None:
+        return None
+    return np.tile(np.asarray(colour, dtype=np.float64), (_PLAIN_SIZE, _PLAIN_SIZE, 1))
+
+
+def _scene_object(spec: ObjectSpec) -> SceneObject:
+    """The scene object of a spec: object-local control vertices, transform = matrix_world."""
+    matrix = np.asarray(spec.matrix_world, dtype=np.float64)
+    linear, translation = matrix[:3, :3], matrix[:3, 3]
+    if not np.isfinite(matrix).all() or np.linalg.cond(linear) > _MAX_CONDITION:
+        raise ValueError(
+            f"object {spec.name!r}: its transform is singular (a zero scale?), so its vertices "
+            "have no object-local coordinates; fix or apply its scale"
+        )
+    local = np.linalg.solve(linear, (np.asarray(spec.vertices) - translation).T).T
+    uvs, uv_faces = spec.uvs, spec.uv_faces
+    if uvs is not None and uv_faces is not None:
+        if uv_faces.size and (uv_faces.min() < 0 or uv_faces.max() >= len(uvs)):
+            raise MeshError(f"object {spec.name!r}: UV indices out of range 0..{len(uvs) - 1}")
+        if not np.isfinite(uvs).all():
+            raise MeshError(f"object {spec.name!r}: non-finite UV coordinates")
+    trainable = frozenset(spec.trainable)
+    albedo = None if "texture" in trainable else _fixed_albedo(spec)
+    if albedo is not None and uvs is None and albedo.shape[0] == _PLAIN_SIZE:
+        # One colour needs no atlas: every corner samples the same texel (xatlas on a large
+        # context mesh would cost seconds for nothing).
+        uvs, uv_faces = np.full((1, 2), 0.5), np.zeros((len(spec.faces), 3), dtype=np.int64)
+    return SceneObject(
+        spec.name,
+        local,
+        spec.faces,
+        uvs,
+        uv_faces,
+        albedo=albedo,
+        transform=matrix,
+        trainable=trainable,
+        prompt=spec.prompt,
+        level=spec.level,
+    )
+
+
+def scene_from_request(request: StartRequest) -> Scene:
+    """The scene of a start request, its objects in the request's order.
+
+    Raises ``ValueError`` (``MeshError`` among them) naming the object for bad input.
+    """
+    return Scene([_scene_object(spec) for spec in request.objects], request.prompt)
+
+
+def config_from_request(request: StartRequest) -> Config:
+    """``preset(request.preset, **request.config)`` with the preview's ``progress_every``.
+
+    Raises ``ValueError`` for unknown keys, bad values, and a bad preview.
+    """
+    for name in ("every", "maps_every", "maps_res"):
+        value = getattr(request.preview, name)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            raise ValueError(f"preview.{name} must be a positive integer, got {value!r}")
+    known = {f.name for f in dataclasses.fields(Config)}
+    unknown = set(request.config) - known
+    if unknown:
+        raise ValueError(f"unknown config keys: {sorted(unknown)}")
+    overrides = {**request.config, "progress_every": request.preview.every}
+    try:
+        return preset(request.preset, **overrides)
+    except TypeError as error:  # a value of the wrong type, e.g. a string for a number
+        raise ValueError(f"bad config: {error}") from None
+
+
+# --------------------------------------------------------------------------------------------
+# Output: maps as preview pixels
+
+
+def _area_weights(n_in: int, n_out: int) -> np.ndarray:
+    """[n_out, n_in]: the share of each input pixel in each output pixel (rows sum to 1)."""
+    edges = np.arange(n_out + 1) * (n_in / n_out)
+    pixels = np.arange(n_in)
+    low = np.maximum(edges[:-1, None], pixels[None, :])
+    high = np.minimum(edges[1:, None], pixels[None, :] + 1)
+    weights = np.clip(high - low, 0.0, None)
+    return weights / weights.sum(axis=1, keepdims=True)
+
+
+def area_downsample(image: np.ndarray, max_side: int) -> np.ndarray:
+    """[H,W,C] -> [h,w,C] with max(h, w) <= max_side, each output pixel the mean of the input
+    area it covers (box filter, exact for any ratio); the image itself if already small."""
+    h, w = image.shape[:2]
+    if max(h, w) <= max_side:
+        return image
+    scale = max_side / max(h, w)
+    out_h = max_side if h >= w else max(1, round(h * scale))
+    out_w = max_side if w >= h else max(1, round(w * scale))
+    if h % out_h == 0 and w % out_w == 0:  # whole blocks (power-of-two maps): a reshape
+        blocks = image.reshape(out_h, h // out_h, out_w, w // out_w, -1)
+        return blocks.mean(axis=(1, 3))
+    rows = np.tensordot(_area_weights(h, out_h), image, axes=(1, 0))
+    return np.einsum("jw,hwc->hjc", _area_weights(w, out_w), rows)
+
+
+def _finite(value: float) -> float | None:
+    """JSON has no NaN or infinity: such a value goes out as null."""
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+# --------------------------------------------------------------------------------------------
+# The worker
+
+
+class Worker:
+    """One run: reads frames from ``frames_in``, writes frames to ``frames_out``.
+
+    ``run()`` returns the process's exit code. A reader thread watches stdin during the run:
+    ``stop``, the end of the stream and a malformed frame all set :attr:`stop`, which the
+    progress callback hands to ``generate``.
+    """
+
+    def __init__(self, frames_in: BinaryIO, frames_out: BinaryIO) -> None:
+        self.reader = MessageReader(frames_in, types=BLENDER_TO_WORKER)
+        self.frames_out = frames_out
+        self.stop = threading.Event()
+        self.input_error: str | None = None  # a malformed frame seen by the reader thread
+        self.gone = False  # Blender's end of stdout is closed
+        self.ended = False  # ``done`` or ``error`` was sent
+        self._sending = threading.local()
+        self.request: StartRequest | None = None
+        self.optimized: list[int] = []  # indices of the objects with trainable parts
+        self.updates = 0
+        self.topology_sent = False
+
+    # Sending ---------------------------------------------------------------------------------
+
+    def send(
+        self,
+        message_type: str,
+        fields: Mapping[str, Any] | None = None,
+        arrays: Mapping[str, np.ndarray] | None = None,
+    ) -> None:
+        """Write one frame; raises ``_Gone`` once Blender's end is closed.
+
+        A log record emitted while a frame is being written (by this thread) is not forwarded:
+        it would re-enter the writer's lock. Nor is one after ``done`` or ``error``: those end
+        the stream.
+        """
+        if getattr(self._sending, "active", False) or (self.ended and message_type == "log"):
+            return
+        if self.gone:
+            raise _Gone
+        self._sending.active = True
+        try:
+            write_message(self.frames_out, message_type, fields, arrays)
+            self.ended = self.ended or message_type in ("done", "error")
+        except OSError as error:  # EPIPE, or EINVAL on Windows pipes
+            self.gone = True
+            raise _Gone from error
+        finally:
+            self._sending.active = False
+
+    def fail(self, kind: str, message: str, trace: str | None = None) -> int:
+        """Send ``error`` (and log it); the exit code for ``kind``."""
+        # The error message itself carries this to Blender; the record is for stderr.
+        log.error("%s error: %s%s", kind, message, f"\n{trace}" if trace else "", extra=_LOCAL)
+        self.send("error", {"kind": kind, "message": message, "traceback": trace})
+        return EXIT_INPUT if kind == "input" else EXIT_ERROR
+
+    def _states(
+        self, objects: Sequence[ObjectResult], max_side: int | None, maps: bool
+    ) -> Iterator[ObjectState]:
+        """The optimized objects' states; maps (downsampled to ``max_side``) if ``maps``."""
+        for i in self.optimized:
+            obj = objects[i]
+            albedo = normal = None
+            if maps:
+                albedo, normal = obj.albedo, obj.normal_map
+                if max_side is not None:
+                    albedo, normal = (area_downsample(m, max_side) for m in (albedo, normal))
+                albedo, normal = messages.pixels_from_map(albedo), messages.pixels_from_map(normal)
+            yield ObjectState(i, obj.vertices, albedo, normal)
+
+    def _send_topology(self, objects: Sequence[ObjectResult]) -> None:
+        if not self.topology_sent:
+            meshes = {
+                i: (objects[i].faces, objects[i].uvs, objects[i].uv_faces) for i in self.optimized
+            }
+            self.send("topology", *messages.encode_topology(meshes))
+            self.topology_sent = True
+
+    def send_update(
+        self, iteration: int, objects: Sequence[ObjectResult], maps: bool, full_size: bool = False
+    ) -> None:
+        """``topology`` if not sent yet, then an ``update``; with ``maps``, the maps at the
+        preview size (at full size with ``full_size``)."""
+        self._send_topology(objects)
+        max_side = None if full_size else self.request.preview.maps_res
+        self.send(
+            "update", *messages.encode_state(iteration, self._states(objects, max_side, maps))
+        )
+        self.updates += 1
+
+    def send_done(self, result: Result) -> None:
+        """``done`` with full-resolution maps."""
+        self._send_topology(result.objects)
+        fields, arrays = messages.encode_state(
+            result.iterations, self._states(result.objects, None, True)
+        )
+        fields.update(stopped=bool(result.stopped), iterations=int(result.iterations))
+        self.send("done", fields, arrays)
+
+    def on_progress(self, progress: Progress) -> bool:
+        """``generate``'s callback: (topology,) update, progress; True asks it to stop.
+
+        The state goes first: once Blender reads "iteration N", the state of iteration N has
+        already arrived, so the progress it shows never runs ahead of the viewport.
+        """
+        maps = self.updates % self.request.preview.maps_every == 0
+        self.send_update(progress.iteration, progress.snapshot(), maps)
+        self.send(
+            "progress",
+            {
+                "iteration": progress.iteration,
+                "iterations": progress.iterations,
+                "loss": _finite(progress.loss),
+                "parts": {k: _finite(v) for k, v in progress.parts.items()},
+                "elapsed_s": _finite(progress.elapsed_s),
+                "eta_s": _finite(progress.eta_s),
+            },
+        )
+        return self.stop.is_set()
+
+    # Receiving -------------------------------------------------------------------------------
+
+    def _listen(self) -> None:
+        """Reader thread: ``stop`` and the end of stdin stop the run, so does a bad frame."""
+        try:
+            for message in self.reader:
+                if message.type != "stop":
+                    self.input_error = f"unexpected {message.type!r} message during a run"
+                    break
+                log.info("stop requested")
+                self.stop.set()
+            else:
+                log.info("stdin closed: stopping the run")
+        except ProtocolError as error:
+            self.input_error = str(error)
+        except OSError as error:
+            log.info("stdin failed (%s): stopping the run", error)
+        self.stop.set()
+
+    # The run ---------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Read ``start``, run it; the exit code. Raises ``_Gone`` if Blender went away."""
+        try:
+            message = self.reader.read()
+        except ProtocolError as error:
+            return self.fail("input", str(error))
+        if message is None:
+            log.info("stdin closed before a start message: nothing to do")
+            return EXIT_ERROR
+        if message.type != "start":
+            return self.fail("input", f"the first message must be 'start', not {message.type!r}")
+        try:
+            self.request = messages.decode_start(message)
+            scene = scene_from_request(self.request)
+            config = config_from_request(self.request)
+        except ValueError as error:  # ProtocolError and MeshError are ValueErrors
+            return self.fail("input", str(error))
+        self.optimized = [i for i, spec in enumerate(self.request.objects) if spec.trainable]
+        log.info(
+            "generating %r: %d iterations, %d of %d objects optimized",
+            scene.prompt,
+            config.iterations,
+            len(self.optimized),
+            len(scene.objects),
+        )
+        threading.Thread(target=self._listen, name="clipmesh-stdin", daemon=True).start()
+        return self._generate(scene, config)
+
+    def _generate(self, scene: Scene, config: Config) -> int:
+        from ..guidance import OfflineError
+        from ..optim.loop import NumericalError, generate
+
+        try:
+            result = generate(scene, config, on_progress=self.on_progress)
+        except _Gone:
+            raise
+        except OfflineError as error:
+            return self.fail("offline", str(error))
+        except MeshError as error:  # e.g. UVs the limit surface cannot use
+            return self.fail("input", str(error))
+        except NumericalError as error:
+            # No ``done`` follows: this last good state is what Blender keeps, maps in full.
+            self.send_update(error.result.iterations, error.result.objects, True, full_size=True)
+            return self.fail("numerical", str(error))
+        except Exception as error:  # every failure must reach Blender
+            return self.fail("internal", f"{type(error).__name__}: {error}", traceback.format_exc())
+        if self.input_error is not None:
+            return self.fail("input", self.input_error)
+        # Before ``done``: nothing follows it on the stream.
+        log.info("done: %d iterations%s", result.iterations, " (stopped)" if result.stopped else "")
+        self.send_done(result)
+        return EXIT_DONE
+
+
+def main() -> int:
+    """``python -m clipmesh.worker``: one run over stdin/stdout; the exit code."""
+    frames_in, frames_out = take_std_streams()
+    logging.basicConfig(
+        level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
+    )
+    worker = Worker(frames_in, frames_out)
+    engine_log = logging.getLogger("clipmesh")
+    engine_log.setLevel(logging.INFO)
+    forward = _ForwardHandler(worker)
+    engine_log.addHandler(forward)
+    try:
+        return worker.run()
+    except _Gone:
+        log.info("Blender closed the pipe: exiting")
+        return EXIT_ERROR
+    except KeyboardInterrupt:  # Ctrl-C in the terminal Blender runs in reaches us too
+        return EXIT_ERROR
+    finally:
+        engine_log.removeHandler(forward)

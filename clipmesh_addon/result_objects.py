@@ -1,0 +1,384 @@
+"""The worker's results on Blender objects: a new mesh, a new material, its two images.
+
+Results never overwrite the user's data. :func:`attach_result_mesh` gives an object a new mesh
+datablock with the rendered mesh's topology and keeps the user's mesh in
+``obj.clipmesh.original_mesh`` (with a fake user, so that it survives saving while nothing else
+uses it); :func:`restore_original` puts it back. The material and the images are new
+datablocks too; meshes, materials and images a run makes are tagged with :data:`RESULT_TAG`,
+so that restoring removes only those.
+
+Materials sit in slots linked to the mesh data (Blender's default), so the result mesh carries
+the result material while the original mesh keeps its own slots untouched. Swapping
+``obj.data`` resizes the object's own slot list to the new mesh's slot count, which would drop
+materials the user linked to the *object*; when there are any, the result mesh gets as many
+(empty) slots as the object has, and the first slot is switched to the data link while the run
+lasts (:func:`assign_result_material`), to be switched back on restore.
+
+Everything on the update path (:func:`set_vertices`, :func:`set_pixels`) is one ``foreach_set``
+of a contiguous float32 array: the mesh's ``position`` attribute takes the raw-copy path (about
+100 times faster than ``vertices.foreach_set("co")``). The albedo image is 8-bit sRGB, the way
+a PNG loads: the engine's albedo is display-referred (it goes to CLIP, and into the exported
+PNGs, as it is), and Blender takes the pixels of a *float* image as scene-linear whatever its
+colour space says. The normal map is data (Non-Color), so it is a float image: its pixels are
+copied as they are, six times faster than the float -> byte conversion of an 8-bit image, and
+without 8-bit banding in the shading. Packed, they become a PNG and an OpenEXR.
+
+bpy and numpy only.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+
+import bpy
+import numpy as np
+
+__all__ = [
+    "RESULT_TAG",
+    "UV_MAP_NAME",
+    "assign_result_material",
+    "attach_result_mesh",
+    "create_result_material",
+    "pack_images",
+    "restore_original",
+    "set_pixels",
+    "set_vertices",
+]
+
+log = logging.getLogger(__name__)
+
+#: ID property set on the meshes, materials and images a run creates (and only on those).
+RESULT_TAG = "clipmesh_result"
+#: The UV map of a result mesh; the material's Normal Map node names it.
+UV_MAP_NAME = "UVMap"
+# ID properties on the object, for restoring: its first material slot was linked to the object
+# before the run; the run (not the user) gave the original mesh its fake user.
+_SLOT_LINK_KEY = "clipmesh_slot0_object_link"
+_FAKE_USER_KEY = "clipmesh_original_fake_user"
+
+# Neutral until the first maps arrive: light grey, and a flat normal ((0,0,1) stored as
+# (n + 1) / 2); a black normal map would tilt every normal.
+_ALBEDO_FILL = (0.8, 0.8, 0.8, 1.0)
+_NORMAL_FILL = (0.5, 0.5, 1.0, 1.0)
+
+
+def _index_array(name: str, array, columns: int) -> np.ndarray:
+    array = np.asarray(array)
+    if array.ndim != 2 or array.shape[1] != columns or not np.issubdtype(array.dtype, np.integer):
+        got = f"{array.dtype} {array.shape}"
+        raise ValueError(f"{name}: expected an [n,{columns}] integer array, got {got}")
+    return array
+
+
+def _float_rows(name: str, array, columns: int) -> np.ndarray:
+    array = np.asarray(array)
+    if array.ndim != 2 or array.shape[1] != columns:
+        raise ValueError(f"{name}: expected an [n,{columns}] array, got shape {array.shape}")
+    return np.ascontiguousarray(array, dtype=np.float32)
+
+
+def _remove_result_data(mesh: bpy.types.Mesh) -> None:
+    """Remove ``mesh`` if a run made it and nothing uses it, then the tagged materials and
+    images it held that nothing else uses."""
+    if mesh.users > 0 or not mesh.get(RESULT_TAG):
+        return
+    materials = [m for m in mesh.materials if m is not None and m.get(RESULT_TAG)]
+    bpy.data.meshes.remove(mesh)
+    for material in materials:
+        if material.users > 0:
+            continue
+        images = []
+        if material.node_tree is not None:
+            images = [
+                node.image
+                for node in material.node_tree.nodes
+                if node.type == "TEX_IMAGE"
+                and node.image is not None
+                and node.image.get(RESULT_TAG)
+            ]
+        bpy.data.materials.remove(material)
+        for image in images:
+            if image.users == 0:
+                bpy.data.images.remove(image)
+
+
+def attach_result_mesh(
+    obj: bpy.types.Object,
+    faces: np.ndarray,
+    uvs: np.ndarray,
+    uv_faces: np.ndarray,
+    vertices: np.ndarray | None = None,
+) -> bpy.types.Mesh:
+    """Give ``obj`` a new mesh datablock (named after it) with the rendered mesh's topology.
+
+    One triangle polygon per face, loop ``3f + k`` = corner ``k`` of face ``f``, a UV map
+    :data:`UV_MAP_NAME` with ``uvs[uv_faces]`` per loop, smooth shading, edges computed.
+
+    The object's current mesh goes to ``obj.clipmesh.original_mesh`` (fake user on) the first
+    time only: on a second run the object holds a previous result, which is replaced (and
+    removed, with its tagged material and images, if nothing else uses it), while the saved
+    original stays.
+
+    Args:
+        obj: a mesh object in object mode (needs the extension's ``Object.clipmesh``).
+        faces: [F,3] integer vertex indices.
+        uvs: [T,2] UV points.
+        uv_faces: [F,3] integer indices into ``uvs`` per corner.
+        vertices: [N,3] object-local positions (Blender units), or None for N = max index + 1
+            zeros (the first ``update`` sets them).
+
+    Returns:
+        The new mesh (now ``obj.data``).
+
+    Raises:
+        ValueError: for a non-mesh object, one in edit mode, or arrays of the wrong shape or
+            with indices out of range.
+    """
+    if obj.type != "MESH":
+        raise ValueError(f"object {obj.name!r} is not a mesh (type {obj.type})")
+    if obj.mode == "EDIT":
+        raise ValueError(f"object {obj.name!r} is in edit mode; leave it first")
+    faces = _index_array("faces", faces, 3)
+    uv_faces = _index_array("uv_faces", uv_faces, 3)
+    uvs = _float_rows("uvs", uvs, 2)
+    n_faces = len(faces)
+    if n_faces == 0:
+        raise ValueError("faces: the result mesh has no faces")
+    if uv_faces.shape != faces.shape:
+        raise ValueError(f"uv_faces: shape {uv_faces.shape} differs from faces {faces.shape}")
+    if vertices is None:
+        n_verts = int(faces.max()) + 1
+        positions = np.zeros((n_verts, 3), dtype=np.float32)
+    else:
+        positions = _float_rows("vertices", vertices, 3)
+        n_verts = len(positions)
+    if faces.min() < 0 or faces.max() >= n_verts:
+        raise ValueError(f"faces: vertex indices outside 0..{n_verts - 1}")
+    if uv_faces.min() < 0 or uv_faces.max() >= len(uvs):
+        raise ValueError(f"uv_faces: UV indices outside 0..{len(uvs) - 1}")
+    # Blender cannot represent a polygon that uses a vertex twice.
+    a, b, c = faces.T
+    if np.any((a == b) | (b == c) | (a == c)):
+        raise ValueError("faces: a triangle uses the same vertex twice")
+
+    mesh = bpy.data.meshes.new(obj.name)
+    mesh[RESULT_TAG] = True
+    # add() + foreach_set builds the mesh in a few C-level copies; from_pydata walks Python
+    # lists (170 ms against about 55 ms for all of this function at 40k vertices).
+    mesh.vertices.add(n_verts)
+    mesh.loops.add(3 * n_faces)
+    mesh.polygons.add(n_faces)
+    mesh.attributes["position"].data.foreach_set("vector", positions.reshape(-1))
+    mesh.loops.foreach_set("vertex_index", faces.astype(np.int32).reshape(-1))
+    # Polygon sizes follow from the start offsets (loop_total is read-only since Blender 4.0).
+    mesh.polygons.foreach_set("loop_start", np.arange(0, 3 * n_faces, 3, dtype=np.int32))
+    uv_layer = mesh.uv_layers.new(name=UV_MAP_NAME)
+    uv_layer.data.foreach_set("uv", uvs[uv_faces.reshape(-1)].reshape(-1))
+    mesh.update(calc_edges=True)
+    mesh.shade_smooth()
+
+    # Keep the object's slot count when it has object-linked materials (see the module doc),
+    # including a first slot that a previous run switched to the data link.
+    if obj.get(_SLOT_LINK_KEY) or any(slot.link == "OBJECT" for slot in obj.material_slots):
+        for _ in obj.material_slots:
+            mesh.materials.append(None)
+
+    settings = obj.clipmesh
+    previous = obj.data
+    if settings.original_mesh is None:
+        if not previous.use_fake_user:
+            previous.use_fake_user = True
+            obj[_FAKE_USER_KEY] = True
+        settings.original_mesh = previous
+        previous = None
+    elif previous == settings.original_mesh:
+        previous = None  # restored by hand; nothing to clean up
+    obj.data = mesh
+    if previous is not None:
+        _remove_result_data(previous)
+    log.debug("attached %d vertices, %d faces to %r", n_verts, n_faces, obj.name)
+    return mesh
+
+
+def restore_original(obj: bpy.types.Object) -> bool:
+    """Put the user's mesh back on ``obj`` (the very datablock ``attach_result_mesh`` saved).
+
+    Clears ``obj.clipmesh.original_mesh`` and the fake user the run gave it, switches a first
+    material slot back to the object link where the run had changed it, and removes the result
+    mesh (and its tagged material and images) when nothing else uses them.
+
+    Returns:
+        True if an original was restored, False if there was none (nothing changes).
+    """
+    settings = getattr(obj, "clipmesh", None)
+    if settings is None or settings.original_mesh is None:
+        return False
+    original = settings.original_mesh
+    result = obj.data
+    obj.data = original
+    settings.original_mesh = None
+    if obj.get(_FAKE_USER_KEY):
+        original.use_fake_user = False
+        del obj[_FAKE_USER_KEY]
+    if obj.get(_SLOT_LINK_KEY):
+        if obj.material_slots:
+            obj.material_slots[0].link = "OBJECT"
+        del obj[_SLOT_LINK_KEY]
+    if result is not None and result != original:
+        _remove_result_data(result)
+    return True
+
+
+def _new_image(name: str, size: int | Sequence[int], non_color: bool) -> bpy.types.Image:
+    width, height = (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
+    if width < 1 or height < 1:
+        raise ValueError(f"image {name!r}: size must be positive, got {width}x{height}")
+    # Float for the non-colour data only (see the module doc).
+    image = bpy.data.images.new(
+        name, width, height, alpha=True, float_buffer=non_color, is_data=non_color
+    )
+    # Set before any pixels: changing a generated image's colour space regenerates it.
+    wanted = "Non-Color" if non_color else "sRGB"
+    if image.colorspace_settings.name != wanted:
+        image.colorspace_settings.name = wanted
+    # Straight alpha: the engine's RGB is not multiplied by its alpha (transparency). The
+    # normal map's alpha carries nothing.
+    image.alpha_mode = "NONE" if non_color else "STRAIGHT"
+    image.generated_color = _NORMAL_FILL if non_color else _ALBEDO_FILL
+    image[RESULT_TAG] = True
+    return image
+
+
+def create_result_material(
+    name: str,
+    albedo_size: int | Sequence[int],
+    normal_size: int | Sequence[int],
+    uv_map: str = UV_MAP_NAME,
+) -> tuple[bpy.types.Material, bpy.types.Image, bpy.types.Image]:
+    """A new material showing a result's albedo (with its alpha) and tangent-space normal map.
+
+    The albedo image is 8-bit sRGB with straight alpha, the normal image float Non-Color with
+    its alpha ignored; they start light grey and flat (0.5, 0.5, 1). Nodes: Image Texture
+    (albedo) Color -> Principled BSDF Base Color, Alpha -> Alpha; Image Texture (normal) ->
+    Normal Map (tangent space, UV map ``uv_map``) -> BSDF Normal; BSDF -> Material Output
+    Surface. Roughness 1 and no specular, the engine's
+    matte Lambert shading; dithered transparency (valid on Blender 4.2 through 5.x).
+
+    Args:
+        name: the material's name; the images are ``"<name> Albedo"`` and ``"<name> Normal"``.
+        albedo_size, normal_size: image sides in pixels, an int (square) or (width, height).
+        uv_map: the UV map the normal map's tangents follow.
+
+    Returns:
+        (material, albedo image, normal image), all new and tagged with :data:`RESULT_TAG`.
+    """
+    albedo = _new_image(f"{name} Albedo", albedo_size, non_color=False)
+    normal = _new_image(f"{name} Normal", normal_size, non_color=True)
+    material = bpy.data.materials.new(name)
+    if material.node_tree is None:
+        material.use_nodes = True  # Blender 4.x; 5.0 gives new materials a node tree already
+    material[RESULT_TAG] = True
+    # EEVEE Next's setting (4.2+); blend_method is its deprecated predecessor.
+    material.surface_render_method = "DITHERED"
+    tree = material.node_tree
+    tree.nodes.clear()
+    nodes, links = tree.nodes, tree.links
+
+    output = nodes.new("ShaderNodeOutputMaterial")
+    output.location = (300, 0)
+    bsdf = nodes.new("ShaderNodeBsdfPrincipled")
+    bsdf.location = (0, 0)
+    bsdf.inputs["Roughness"].default_value = 1.0
+    specular = bsdf.inputs.get("Specular IOR Level")
+    if specular is not None:
+        specular.default_value = 0.0
+    albedo_node = nodes.new("ShaderNodeTexImage")
+    albedo_node.name = albedo_node.label = "Albedo"
+    albedo_node.image = albedo
+    albedo_node.location = (-400, 200)
+    normal_node = nodes.new("ShaderNodeTexImage")
+    normal_node.name = normal_node.label = "Normal"
+    normal_node.image = normal
+    normal_node.location = (-600, -250)
+    normal_map = nodes.new("ShaderNodeNormalMap")
+    normal_map.space = "TANGENT"
+    normal_map.uv_map = uv_map
+    normal_map.location = (-250, -250)
+
+    links.new(albedo_node.outputs["Color"], bsdf.inputs["Base Color"])
+    links.new(albedo_node.outputs["Alpha"], bsdf.inputs["Alpha"])
+    links.new(normal_node.outputs["Color"], normal_map.inputs["Color"])
+    links.new(normal_map.outputs["Normal"], bsdf.inputs["Normal"])
+    links.new(bsdf.outputs["BSDF"], output.inputs["Surface"])
+    return material, albedo, normal
+
+
+def assign_result_material(obj: bpy.types.Object, material: bpy.types.Material) -> None:
+    """Put ``material`` in the first slot of ``obj``'s result mesh (after
+    :func:`attach_result_mesh`), linked to the mesh data.
+
+    Raises:
+        ValueError: if ``obj`` holds no result mesh (its original is not saved).
+    """
+    settings = obj.clipmesh
+    if settings.original_mesh is None or obj.data == settings.original_mesh:
+        raise ValueError(f"object {obj.name!r} has no result mesh; attach one first")
+    mesh = obj.data
+    if len(mesh.materials) == 0:
+        mesh.materials.append(material)
+    else:
+        mesh.materials[0] = material
+    slot = obj.material_slots[0]
+    if slot.link == "OBJECT":
+        # Remember it once: a second run finds the slot already switched.
+        if _SLOT_LINK_KEY not in obj:
+            obj[_SLOT_LINK_KEY] = True
+        slot.link = "DATA"
+
+
+def set_vertices(mesh: bpy.types.Mesh, vertices: np.ndarray) -> None:
+    """Move the mesh's vertices to ``vertices``: [N,3] object-local positions (Blender units),
+    N = the mesh's vertex count; float32 C-contiguous is copied without conversion.
+
+    Raises:
+        ValueError: when the shape is not [N,3] for this mesh.
+    """
+    vertices = np.asarray(vertices)
+    n = len(mesh.vertices)
+    if vertices.shape != (n, 3):
+        raise ValueError(
+            f"mesh {mesh.name!r} has {n} vertices; got vertex positions of shape {vertices.shape}"
+        )
+    flat = np.ascontiguousarray(vertices, dtype=np.float32).reshape(-1)
+    mesh.attributes["position"].data.foreach_set("vector", flat)
+    mesh.update()
+
+
+def set_pixels(image: bpy.types.Image, pixels: np.ndarray) -> None:
+    """Write ``pixels`` into ``image``: [h,w,4] float32 RGBA in [0,1], Blender's layout (row 0
+    at the bottom). The image is rescaled first when its size differs.
+
+    Raises:
+        ValueError: when ``pixels`` is not [h,w,4] or the image does not have 4 channels.
+    """
+    pixels = np.asarray(pixels)
+    if pixels.ndim != 3 or pixels.shape[2] != 4 or pixels.shape[0] < 1 or pixels.shape[1] < 1:
+        raise ValueError(f"image {image.name!r}: expected [h,w,4] pixels, got {pixels.shape}")
+    if image.channels != 4:
+        raise ValueError(f"image {image.name!r} has {image.channels} channels, expected 4")
+    height, width = pixels.shape[:2]
+    if tuple(image.size) != (width, height):
+        image.scale(width, height)
+    # A contiguous float32 buffer goes through foreach_set's buffer path; anything else (a
+    # list, float64) is converted element by element or refused.
+    image.pixels.foreach_set(np.ascontiguousarray(pixels, dtype=np.float32).reshape(-1))
+    image.update()
+
+
+def pack_images(*images: bpy.types.Image) -> None:
+    """Pack ``images`` into the .blend file with their current pixels (Blender writes 8-bit
+    images as PNG, float images as OpenEXR); pack again after later ``set_pixels`` calls, or
+    the file keeps the older pixels."""
+    for image in images:
+        image.pack()

@@ -1,0 +1,110 @@
+"""The CLIP-Mesh sidebar panel and its sub-panels: run, settings, model, objects."""
+
+from __future__ import annotations
+
+import bpy
+
+from .. import session
+from .progress import progress_text
+
+
+class _Sidebar:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "CLIP-Mesh"
+
+
+def _draw_message(layout, text: str, icon: str) -> None:
+    lines = text.splitlines()
+    for i, line in enumerate(lines):
+        layout.label(text=line, icon=icon if i == 0 else "BLANK1")
+
+
+class CLIPMESH_PT_main(_Sidebar, bpy.types.Panel):
+    bl_label = "CLIP-Mesh"
+
+    def draw(self, context: bpy.types.Context) -> None:
+        layout = self.layout
+        settings = context.scene.clipmesh
+        layout.prop(settings, "prompt", text="")
+        running = session.active_session()
+        row = layout.row(align=True)
+        row.scale_y = 1.4
+        if running is None:
+            row.operator("clipmesh.generate", icon="PLAY")
+        else:
+            row.operator("clipmesh.stop", icon="PAUSE")
+            layout.progress(
+                factor=running.status.fraction, type="BAR", text=progress_text(running.status)
+            )
+        last = session.last_session()
+        if running is None and last is not None and last.status.message:
+            icon = "ERROR" if last.status.state == "failed" else "INFO"
+            _draw_message(layout.box(), last.status.message, icon)
+        layout.operator("clipmesh.add_template", icon="MESH_UVSPHERE")
+
+
+class CLIPMESH_PT_settings(_Sidebar, bpy.types.Panel):
+    bl_label = "Settings"
+    bl_parent_id = "CLIPMESH_PT_main"
+
+    def draw(self, context: bpy.types.Context) -> None:
+        layout = self.layout
+        layout.use_property_split = True
+        settings = context.scene.clipmesh
+        layout.enabled = session.active_session() is None
+        layout.prop(settings, "preset")
+        column = layout.column(align=True)
+        for name in ("iterations", "batch", "render_res", "texture_res"):
+            column.prop(settings, name)
+        layout.prop(settings, "seed")
+        layout.prop(settings, "device")
+        layout.prop(settings, "preview_every")
+
+
+class CLIPMESH_PT_model(_Sidebar, bpy.types.Panel):
+    bl_label = "Guidance"
+    bl_parent_id = "CLIPMESH_PT_main"
+    bl_options = {"DEFAULT_CLOSED"}  # noqa: RUF012
+
+    def draw(self, context: bpy.types.Context) -> None:
+        layout = self.layout
+        layout.use_property_split = True
+        settings = context.scene.clipmesh
+        layout.enabled = session.active_session() is None
+        layout.prop(settings, "clip_model")
+        layout.prop(settings, "clip_tag")
+        layout.prop(settings, "use_prior")
+        column = layout.column()
+        column.enabled = settings.use_prior
+        column.prop(settings, "prior_checkpoint")
+        column.prop(settings, "prior_weight")
+
+
+class CLIPMESH_PT_objects(_Sidebar, bpy.types.Panel):
+    bl_label = "Objects"
+    bl_parent_id = "CLIPMESH_PT_main"
+
+    def draw(self, context: bpy.types.Context) -> None:
+        layout = self.layout
+        layout.enabled = session.active_session() is None
+        meshes = [o for o in context.selected_objects if o.type == "MESH"]
+        if not meshes:
+            layout.label(text="Select the objects taking part", icon="INFO")
+        for obj in meshes:
+            props = obj.clipmesh
+            box = layout.box()
+            header = box.row()
+            header.label(text=obj.name, icon="OBJECT_DATA")
+            header.prop(props, "role", text="")
+            if props.role == "OPTIMIZE":
+                row = box.row(align=True)
+                row.prop(props, "train_shape", toggle=True)
+                row.prop(props, "train_texture", toggle=True)
+                row.prop(props, "train_normal", toggle=True)
+                box.prop(props, "level")
+            box.prop(props, "prompt")
+        layout.operator("clipmesh.restore_original", icon="LOOP_BACK")
+
+
+classes = (CLIPMESH_PT_main, CLIPMESH_PT_settings, CLIPMESH_PT_model, CLIPMESH_PT_objects)

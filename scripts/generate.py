@@ -1,0 +1,166 @@
+"""Generate headless: the N-panel's run from a command line, for batch work.
+
+    blender --background scene.blend --python scripts/generate.py -- \\
+        --prompt "a wooden chair" --objects Chair --frozen Floor --out result.blend \\
+        [--glb result.glb]
+
+or the same with plain Python and the bpy module (``--scene`` opens the .blend)::
+
+    python scripts/generate.py --scene scene.blend --prompt "a wooden chair" --out result.blend
+
+Without ``--objects`` the paper's template sphere is added at the origin and optimized. The
+run is the same session the panel drives (``clipmesh_addon.session``), pumped in a loop since
+timers do not fire in background mode. Exit codes: 0 done (or stopped), 1 the run failed,
+2 bad arguments or objects.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+from pathlib import Path
+
+import bpy
+
+# The extension's root (this file is scripts/generate.py in the repository and in the
+# installed extension alike).
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGE = "clipmesh_headless"
+
+
+def parse_args(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(
+        prog="generate.py", description="Generate textured meshes from a prompt, headless."
+    )
+    parser.add_argument("--prompt", required=True, help="what to make")
+    parser.add_argument("--scene", type=Path, help="a .blend to open first (plain Python)")
+    parser.add_argument("--objects", nargs="*", default=[], help="objects to optimize")
+    parser.add_argument("--frozen", nargs="*", default=[], help="objects that give context")
+    parser.add_argument("--out", type=Path, required=True, help="the .blend to write")
+    parser.add_argument("--glb", type=Path, help="also export the optimized objects as .glb")
+    parser.add_argument("--preset", choices=("draft", "standard", "paper"), default="draft")
+    for name in ("iterations", "batch", "render_res", "texture_res", "seed", "preview_every"):
+        parser.add_argument("--" + name.replace("_", "-"), dest=name, type=int)
+    parser.add_argument("--clip", help="CLIP model as NAME[:TAG], e.g. ViT-B-32:openai")
+    parser.add_argument("--device", choices=("auto", "cuda", "mps", "cpu"))
+    parser.add_argument("--prior", type=Path, help="a diffusion prior checkpoint")
+    parser.add_argument("--python", help="the worker's Python (default: the preferences')")
+    parser.add_argument("--offline", action="store_true", help="never download weights")
+    parser.add_argument("--cache-dir", help="where model weights are cached")
+    # Blender passes the script's own arguments after "--"; plain Python passes them directly.
+    return parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])
+
+
+def load_extension():
+    """The enabled CLIP-Mesh extension, or this folder's copy loaded and registered."""
+    for name in list(sys.modules):
+        if name.endswith(".clipmesh_addon.session") and hasattr(bpy.types.Scene, "clipmesh"):
+            return sys.modules[name.removesuffix(".clipmesh_addon.session")]
+    spec = importlib.util.spec_from_file_location(
+        PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
+    )
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[PACKAGE] = module
+    spec.loader.exec_module(module)
+    module.register()
+    return module
+
+
+def configure(settings, args: argparse.Namespace, config) -> None:
+    """Copy the arguments onto the scene's settings (what the panel would show)."""
+    settings.prompt = args.prompt
+    settings.preset = args.preset  # fills in the schedule fields
+    for name in ("iterations", "batch", "render_res", "texture_res", "seed", "preview_every"):
+        if getattr(args, name) is not None:
+            setattr(settings, name, getattr(args, name))
+    if args.clip:
+        name, tag = config.parse_clip_spec(args.clip)
+        settings.clip_model, settings.clip_tag = name, tag or ""
+    if args.device:
+        settings.device = args.device
+    if args.prior:
+        settings.use_prior = True
+        settings.prior_checkpoint = str(args.prior.resolve())
+
+
+def pick_objects(args: argparse.Namespace) -> list:
+    """The objects taking part, their roles set; LookupError naming any that are missing."""
+    missing = [n for n in (*args.objects, *args.frozen) if n not in bpy.data.objects]
+    if missing:
+        raise LookupError(f"no object named {', '.join(map(repr, missing))} in the scene")
+    if not args.objects:
+        bpy.ops.clipmesh.add_template()
+        optimized = [bpy.context.view_layer.objects.active]
+        optimized[0].location = (0.0, 0.0, 0.0)
+    else:
+        optimized = [bpy.data.objects[n] for n in args.objects]
+    frozen = [bpy.data.objects[n] for n in args.frozen]
+    for obj in optimized:
+        obj.clipmesh.role = "OPTIMIZE"
+    for obj in frozen:
+        obj.clipmesh.role = "FROZEN"
+    return optimized + frozen
+
+
+def print_status(status) -> None:
+    if status.state == "running":
+        loss = "" if status.loss is None else f" loss {status.loss:.4f}"
+        eta = "" if status.eta_s is None else f" eta {status.eta_s:.0f} s"
+        print(f"iteration {status.iteration}/{status.iterations}{loss}{eta}", flush=True)
+
+
+def export_glb(path: Path, objects: list) -> None:
+    """Write the objects as binary glTF with Blender's own exporter (textures embedded)."""
+    bpy.ops.object.select_all(action="DESELECT")
+    for obj in objects:
+        obj.select_set(True)
+    bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True)
+
+
+def main(argv: list[str]) -> int:
+    args = parse_args(argv)
+    if args.scene is not None:
+        bpy.ops.wm.open_mainfile(filepath=str(args.scene))
+    extension = load_extension()
+    session_module = extension.clipmesh_addon.session
+    worker_env = extension.clipmesh_addon.worker_env
+    configure(bpy.context.scene.clipmesh, args, extension.clipmesh.optim.config)
+    try:
+        objects = pick_objects(args)
+    except LookupError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    settings = worker_env.worker_settings(bpy.context)
+    if args.python:
+        settings.python = args.python
+        settings.site_packages = str(worker_env.site_packages_dir(args.python))
+    if args.offline:
+        settings.offline = True
+    if args.cache_dir:
+        settings.cache_dir = args.cache_dir
+    try:
+        session = session_module.Session.start(bpy.context, objects, settings)
+    except session_module.SessionError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    status = session.run_blocking(print_status)
+    print(status.message, file=sys.stderr if status.state == "failed" else sys.stdout)
+    optimized = [o for o in objects if o.clipmesh.role == "OPTIMIZE"]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    # The partial result of a failed run is saved too: it is what the user would have in the
+    # viewport, and the original meshes stay restorable inside the file.
+    bpy.ops.wm.save_as_mainfile(filepath=str(args.out.resolve()))
+    print(f"wrote {args.out}")
+    if args.glb is not None and status.state != "failed":
+        args.glb.parent.mkdir(parents=True, exist_ok=True)
+        export_glb(args.glb.resolve(), optimized)
+        print(f"wrote {args.glb}")
+    return 1 if status.state == "failed" else 0
+
+
+if __name__ == "__main__":
+    code = main(sys.argv)
+    # In Blender, sys.exit inside --python leaves Blender running the rest of its arguments;
+    # a non-zero code must reach the shell.
+    sys.exit(code)

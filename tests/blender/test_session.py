@@ -1,0 +1,318 @@
+"""A run end to end from Blender's side: scene -> worker -> scene, and every way it can end.
+
+The worker is the real one (``python -m clipmesh.worker`` in ``worker_python``) guided by a tiny
+random CLIP saved to disk, at a few iterations and 32-pixel views; the fault tests replace it
+with ``fake_worker.py``. The references are the scene as it was before the run, read back
+through plain bpy access, and the counts of one Loop subdivision step (V + E vertices, 4F
+faces) for the rendered mesh at level 1.
+"""
+
+import importlib
+import os
+import signal
+import stat
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from extension import load_extension, unload_extension
+
+EXT_NAME = "clipmesh_extension_session_test"
+HERE = Path(__file__).resolve().parent
+
+pytestmark = pytest.mark.blender
+
+
+@pytest.fixture(scope="module")
+def extension(bpy):
+    module = load_extension(EXT_NAME)
+    module.register()
+    yield module
+    module.unregister()
+    unload_extension(EXT_NAME)
+
+
+@pytest.fixture(scope="module")
+def session_module(extension):
+    return importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
+
+
+@pytest.fixture
+def worker(extension, worker_python):
+    env = importlib.import_module(EXT_NAME + ".clipmesh_addon.worker_env")
+    return env.WorkerSettings(python=worker_python, cache_dir="", offline=True, site_packages="")
+
+
+@pytest.fixture
+def scene(bpy, extension, tiny_model):
+    """A fresh scene with the run's settings at test size."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    settings = bpy.context.scene.clipmesh
+    settings.prompt = "a red cube"
+    settings.iterations, settings.batch = 6, 2
+    settings.render_res, settings.texture_res = 32, 16
+    settings.preview_every = 2
+    settings.clip_model, settings.clip_tag = tiny_model, ""
+    settings.device = "cpu"
+    yield bpy.context.scene
+    session = importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
+    session.shutdown()
+
+
+def _sphere(bpy, level=1):
+    bpy.ops.clipmesh.add_template()
+    obj = bpy.context.view_layer.objects.active
+    obj.location = (0.5, 0.0, 0.0)
+    obj.scale = (1.5, 1.5, 1.5)
+    obj.clipmesh.level = level
+    return obj
+
+
+def _textured_plane(bpy):
+    bpy.ops.mesh.primitive_plane_add(size=4.0, location=(0.0, 0.0, -1.2))
+    plane = bpy.context.view_layer.objects.active
+    plane.name = "Floor"
+    image = bpy.data.images.new("floor", 8, 8, alpha=True)
+    rng = np.random.default_rng(1)
+    image.pixels.foreach_set(rng.random(8 * 8 * 4).astype(np.float32))
+    material = bpy.data.materials.new("floor")
+    if material.node_tree is None:  # Blender 4.2; 5.0 always has one (and deprecates use_nodes)
+        material.use_nodes = True
+    tree = material.node_tree
+    tex = tree.nodes.new("ShaderNodeTexImage")
+    tex.image = image
+    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
+    tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    plane.data.materials.append(material)
+    plane.clipmesh.role = "FROZEN"
+    return plane
+
+
+def _mesh_state(mesh) -> dict:
+    """Everything of a mesh a run could change, read the plain way."""
+    uv = mesh.uv_layers.active
+    return {
+        "name": mesh.name,
+        "co": [tuple(v.co) for v in mesh.vertices],
+        "faces": [tuple(p.vertices) for p in mesh.polygons],
+        "uv": [tuple(d.uv) for d in uv.data] if uv else None,
+        "materials": [m.name if m else None for m in mesh.materials],
+    }
+
+
+def _edges(mesh) -> int:
+    return len({tuple(sorted(e)) for p in mesh.polygons for e in p.edge_keys})
+
+
+def _pixels(image) -> np.ndarray:
+    values = np.empty(len(image.pixels), dtype=np.float32)
+    image.pixels.foreach_get(values)
+    return values.reshape(image.size[1], image.size[0], image.channels)
+
+
+def _restore(bpy, obj):
+    """Restore Original as the panel's button does: on the selected objects."""
+    for other in bpy.context.selected_objects:
+        other.select_set(False)
+    obj.select_set(True)
+    return bpy.ops.clipmesh.restore_original()
+
+
+def _run(session_module, bpy, objects, worker):
+    session = session_module.Session.start(bpy.context, objects, worker)
+    status = session.run_blocking()
+    return session, status
+
+
+def test_two_object_scene_end_to_end(bpy, scene, session_module, worker, monkeypatch):
+    sphere, plane = _sphere(bpy), _textured_plane(bpy)
+    original = sphere.data
+    before_sphere, before_plane = _mesh_state(original), _mesh_state(plane.data)
+    floor_pixels = _pixels(bpy.data.images["floor"]).copy()
+    n_vertices, n_faces, n_edges = len(original.vertices), len(original.polygons), _edges(original)
+
+    result_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.result_objects")
+    seen = []
+    set_vertices = result_objects.set_vertices
+    monkeypatch.setattr(
+        result_objects, "set_vertices", lambda m, v: (seen.append(v.copy()), set_vertices(m, v))
+    )
+    session, status = _run(session_module, bpy, [sphere, plane], worker)
+
+    assert status.state == "finished", status.message
+    assert status.iteration == 6
+    assert session.worker.returncode == 0  # the worker has exited, cleanly
+    mesh = sphere.data
+    assert mesh is not original
+    # Level 1: one Loop step of the control mesh.
+    assert len(mesh.vertices) == n_vertices + n_edges
+    assert len(mesh.polygons) == 4 * n_faces
+    assert all(len(p.vertices) == 3 for p in mesh.polygons)
+    assert mesh.uv_layers.active is not None
+    # Object-local coordinates: the limit surface of the unit template, not its world copy.
+    first, last = seen[0], seen[-1]
+    radii = np.linalg.norm(first, axis=1)
+    assert 0.9 < radii.min() and radii.max() < 1.01
+    assert np.abs(last - first).max() > 1e-4  # the vertices moved
+    final = np.array([v.co for v in mesh.vertices])
+    np.testing.assert_allclose(final, last, atol=1e-6)
+
+    material = mesh.materials[0]
+    nodes = material.node_tree.nodes
+    bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
+    albedo_node = bsdf.inputs["Base Color"].links[0].from_node
+    assert albedo_node.type == "TEX_IMAGE"
+    assert bsdf.inputs["Alpha"].links[0].from_node == albedo_node
+    normal_map = bsdf.inputs["Normal"].links[0].from_node
+    assert normal_map.type == "NORMAL_MAP" and normal_map.space == "TANGENT"
+    normal_node = normal_map.inputs["Color"].links[0].from_node
+    assert normal_node.image.colorspace_settings.name == "Non-Color"
+    for image in (albedo_node.image, normal_node.image):
+        assert tuple(image.size) == (16, 16)
+        assert _pixels(image)[..., :3].std() > 1e-4  # varying pixels, not a blank
+        assert image.packed_file is not None  # saved with the .blend
+
+    # The frozen plane is untouched.
+    assert _mesh_state(plane.data) == before_plane
+    np.testing.assert_array_equal(_pixels(bpy.data.images["floor"]), floor_pixels)
+
+    # Restoring gives back the original datablock, exactly as it was.
+    assert _restore(bpy, sphere) == {"FINISHED"}
+    assert sphere.data == original
+    assert _mesh_state(sphere.data) == before_sphere
+
+
+def test_stop_mid_run_keeps_the_partial_result(bpy, scene, session_module, worker):
+    scene.clipmesh.iterations, scene.clipmesh.preview_every = 400, 1
+    sphere = _sphere(bpy, level=0)
+    original = sphere.data
+    session = session_module.Session.start(bpy.context, [sphere], worker)
+    deadline = time.monotonic() + 120
+    while session.status.iteration < 2 and time.monotonic() < deadline:
+        assert session.pump(timeout=1.0), session.status.message
+    session.stop()
+    status = session.run_blocking()
+    assert status.state == "stopped", status.message
+    assert 2 <= status.iteration < 400
+    assert sphere.data is not original and len(sphere.data.vertices) == len(original.vertices)
+    assert session.worker.returncode == 0
+    assert sphere.data.materials[0] is not None
+
+
+def test_killed_worker_is_reported_and_the_scene_stays_consistent(
+    bpy, scene, session_module, worker
+):
+    scene.clipmesh.iterations, scene.clipmesh.preview_every = 400, 1
+    sphere, plane = _sphere(bpy, level=0), _textured_plane(bpy)
+    original, before_plane = sphere.data, _mesh_state(plane.data)
+    session = session_module.Session.start(bpy.context, [sphere, plane], worker)
+    deadline = time.monotonic() + 120
+    while session.status.iteration < 1 and time.monotonic() < deadline:
+        assert session.pump(timeout=1.0), session.status.message
+    os.kill(session.worker.pid, signal.SIGKILL)
+    status = session.run_blocking()
+    assert status.state == "failed"
+    assert "exited" in status.message
+    assert session_module.active_session() is None
+    # The partial result is whole: the last update's vertices on the new topology.
+    assert sphere.data is not original
+    assert len(sphere.data.vertices) == len(original.vertices)
+    assert _mesh_state(plane.data) == before_plane
+    assert _restore(bpy, sphere) == {"FINISHED"}
+    assert sphere.data == original
+
+
+def _fake_worker(tmp_path, worker_python, case) -> str:
+    script = tmp_path / "fake-python"
+    script.write_text(f'#!/bin/sh\nexec "{worker_python}" "{HERE / "fake_worker.py"}" {case}\n')
+    script.chmod(script.stat().st_mode | stat.S_IEXEC)
+    return str(script)
+
+
+@pytest.mark.parametrize(
+    ("case", "reason"),
+    [
+        ("truncated", "truncated"),
+        ("oversized", "over the limit"),
+        ("wrong_dtype", "complex128"),
+        ("bad_json", "JSON"),
+    ],
+)
+def test_malformed_frames_are_refused_with_a_clear_error(
+    bpy, scene, session_module, worker, worker_python, tmp_path, case, reason
+):
+    sphere = _sphere(bpy, level=0)
+    original = sphere.data
+    worker.python = _fake_worker(tmp_path, worker_python, case)
+    session, status = _run(session_module, bpy, [sphere], worker)
+    assert status.state == "failed"
+    assert "malformed frame" in status.message and reason in status.message, status.message
+    assert sphere.data == original  # nothing arrived before the fault: nothing changed
+    assert session.worker.returncode is not None
+
+
+def test_objects_that_cannot_take_part_are_named_and_nothing_starts(
+    bpy, scene, session_module, worker, monkeypatch
+):
+    import bmesh
+
+    sphere = _sphere(bpy, level=0)
+    # Three triangles on one edge: not manifold.
+    mesh = bpy.data.meshes.new("fin")
+    bm = bmesh.new()
+    a, b = bm.verts.new((0, 0, 0)), bm.verts.new((1, 0, 0))
+    for p in ((0, 1, 0), (0, -1, 0), (0, 0, 1)):
+        bm.faces.new((a, b, bm.verts.new(p)))
+    bm.to_mesh(mesh)
+    bm.free()
+    fin = bpy.data.objects.new("Fin", mesh)
+    empty_mesh = bpy.data.objects.new("Loose Points", bpy.data.meshes.new("points"))
+    empty_mesh.data.vertices.add(3)
+    for obj in (fin, empty_mesh):
+        scene.collection.objects.link(obj)
+
+    started = []
+    monkeypatch.setattr(session_module, "WorkerProcess", lambda *a, **k: started.append(a))
+    with pytest.raises(session_module.SessionError) as error:
+        session_module.Session.start(bpy.context, [sphere, fin, empty_mesh], worker)
+    message = str(error.value)
+    assert "'Fin'" in message and "manifold" in message
+    assert "'Loose Points'" in message and "no faces" in message
+    assert "'CLIP-Mesh Template'" not in message
+    assert not started and session_module.active_session() is None
+
+
+def test_a_second_generate_while_one_runs_is_refused(bpy, scene, session_module, worker):
+    scene.clipmesh.iterations = 400
+    sphere = _sphere(bpy, level=0)
+    session = session_module.Session.start(bpy.context, [sphere], worker)
+    try:
+        with pytest.raises(session_module.SessionError, match="already running"):
+            session_module.Session.start(bpy.context, [sphere], worker)
+        assert not bpy.ops.clipmesh.generate.poll()
+    finally:
+        session.close()
+    assert session.worker.returncode is not None
+
+
+def test_loading_a_file_ends_the_worker(bpy, scene, session_module, worker, tmp_path):
+    scene.clipmesh.iterations = 400
+    sphere = _sphere(bpy, level=0)
+    session = session_module.Session.start(bpy.context, [sphere], worker)
+    path = tmp_path / "other.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), copy=True)
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    assert session.worker.returncode is not None
+    assert session_module.active_session() is None
+
+
+def test_unregister_ends_the_worker(bpy, scene, extension, session_module, worker):
+    scene.clipmesh.iterations = 400
+    sphere = _sphere(bpy, level=0)
+    session = session_module.Session.start(bpy.context, [sphere], worker)
+    extension.unregister()
+    try:
+        assert session.worker.returncode is not None
+    finally:
+        extension.register()

@@ -1,0 +1,515 @@
+"""The worker process (``python -m clipmesh.worker``) over real pipes, with a tiny CLIP on disk.
+
+The reference for what the worker streams is the same run made in this process through
+``generate`` (same seed, one thread each): the worker must send exactly that state, in object
+space and in Blender's pixel layout.
+"""
+
+import os
+import queue
+import subprocess
+import sys
+import threading
+import time
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tiny_clip import write_tiny_model_dir
+
+from clipmesh.geometry import grid, uv_sphere
+from clipmesh.optim.config import preset
+from clipmesh.optim.loop import NumericalError, generate
+from clipmesh.protocol import (
+    WORKER_TO_BLENDER,
+    Message,
+    encode,
+    iter_messages,
+    read_message,
+    write_message,
+)
+from clipmesh.scene import Scene, template_sphere
+from clipmesh.worker.messages import (
+    ObjectSpec,
+    Preview,
+    StartRequest,
+    decode_state,
+    decode_topology,
+    encode_start,
+)
+from clipmesh.worker.run import (
+    Worker,
+    area_downsample,
+    config_from_request,
+    scene_from_request,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+#: The sphere's placement in the world: scale 2, then a translation.
+MATRIX = np.diag([2.0, 2.0, 2.0, 1.0])
+MATRIX[:3, 3] = (1.0, -2.0, 0.5)
+PREVIEW = Preview(every=2, maps_every=2, maps_res=8)
+TINY = dict(iterations=6, batch=2, render_res=32, texture_res=16, device="cpu")
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory) -> str:
+    return write_tiny_model_dir(tmp_path_factory.mktemp("tiny-clip"))
+
+
+def sphere_spec() -> ObjectSpec:
+    mesh = uv_sphere()
+    world = mesh.vertices @ MATRIX[:3, :3].T + MATRIX[:3, 3]
+    return ObjectSpec("Sphere.001", world, mesh.faces, MATRIX, uvs=mesh.uvs, uv_faces=mesh.uv_faces)
+
+
+def plane_spec() -> ObjectSpec:
+    """Frozen context below the sphere: one colour, no UVs."""
+    plane = grid(2, 2, size=8.0)
+    return ObjectSpec(
+        "Ground", plane.vertices - (0, 0, 2.5), plane.faces, np.eye(4), trainable=(),
+        color=(0.2, 0.6, 0.3, 1.0),
+    )  # fmt: skip
+
+
+def request(model: str, objects=None, **config) -> StartRequest:
+    config = {**TINY, "clip_models": [[model, None]], **config}
+    objects = objects if objects is not None else [sphere_spec(), plane_spec()]
+    return StartRequest("a red apple", objects, "draft", config, PREVIEW)
+
+
+class Child:
+    """The worker on pipes; a thread queues its messages (None at the end of its stdout)."""
+
+    def __init__(self, tmp_path: Path, threaded: bool = True) -> None:
+        self.log_path = tmp_path / f"worker-{time.monotonic_ns()}.log"
+        with open(self.log_path, "wb") as log:  # a file: a full stderr pipe would block it
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "clipmesh.worker"],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=log,
+                cwd=ROOT,
+                env=ENV,
+            )
+        self.queue: queue.Queue = queue.Queue()
+        if threaded:
+            threading.Thread(target=self._read, daemon=True).start()
+
+    def _read(self) -> None:
+        try:
+            for message in iter_messages(self.proc.stdout, types=WORKER_TO_BLENDER):
+                self.queue.put(message)
+            self.queue.put(None)
+        except Exception as error:  # handed to the test
+            self.queue.put(error)
+
+    def send(self, message_type: str, fields=None, arrays=None) -> None:
+        write_message(self.proc.stdin, message_type, fields, arrays)
+
+    def start(self, req: StartRequest) -> None:
+        self.send("start", *encode_start(req))
+
+    def next(self, timeout: float = 60) -> Message | None:
+        item = self.queue.get(timeout=timeout)
+        if isinstance(item, Exception):
+            raise item
+        return item
+
+    def until(self, message_type: str) -> list[Message]:
+        """Messages up to and including the first of ``message_type``."""
+        seen = []
+        while (message := self.next()) is not None:
+            seen.append(message)
+            if message.type == message_type:
+                return seen
+        raise AssertionError(f"the worker ended before a {message_type!r}: {self.stderr}")
+
+    def rest(self) -> list[Message]:
+        seen = []
+        while (message := self.next()) is not None:
+            seen.append(message)
+        return seen
+
+    def wait(self, timeout: float = 30) -> int:
+        try:
+            return self.proc.wait(timeout)
+        finally:
+            self.proc.kill()
+
+    @property
+    def stderr(self) -> str:
+        return self.log_path.read_text(errors="replace")
+
+
+def frames(messages: list[Message]) -> list[Message]:
+    """Without the ``log`` messages."""
+    return [m for m in messages if m.type != "log"]
+
+
+# --------------------------------------------------------------------------------------------
+# A full run, and the same run in-process
+
+
+@pytest.fixture(scope="module")
+def full_run(tiny_model, tmp_path_factory):
+    req = request(tiny_model)
+    child = Child(tmp_path_factory.mktemp("worker"))
+    child.start(req)
+    messages = child.rest()
+    return req, messages, child.wait(), child.stderr
+
+
+@pytest.fixture(scope="module")
+def reference(tiny_model):
+    """Snapshots at each progress call and the result of the same run in this process, the
+    sphere given in object space (the template itself) with the transform."""
+    sphere = template_sphere("Sphere.001")
+    sphere.transform = MATRIX
+    ground = scene_from_request(request(tiny_model)).objects[1]
+    config = preset("draft", **TINY, clip_models=[[tiny_model, None]], progress_every=2)
+    snapshots = {}
+
+    def keep(progress):
+        snapshots[progress.iteration] = progress.snapshot()
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        result = generate(Scene([sphere, ground], "a red apple"), config, on_progress=keep)
+    finally:
+        torch.set_num_threads(threads)
+    return snapshots, result
+
+
+def test_messages_come_in_order_and_the_run_ends_with_done(full_run):
+    _, messages, returncode, stderr = full_run
+    assert returncode == 0, stderr
+    assert "Traceback" not in stderr
+    types = [m.type for m in frames(messages)]
+    # Each report's state before its progress: the progress shown never runs ahead of it.
+    expected = ["topology", "update", "progress", "update", "progress", "update", "progress"]
+    assert types == [*expected, "done"]
+    progress = [m.fields for m in messages if m.type == "progress"]
+    assert [p["iteration"] for p in progress] == [2, 4, 6]
+    assert all(p["iterations"] == 6 and np.isfinite(p["loss"]) for p in progress)
+    assert {"clip", "laplacian"} <= set(progress[0]["parts"])
+    assert [m.fields["iteration"] for m in messages if m.type == "update"] == [2, 4, 6]
+    done = messages[-1]
+    assert done.fields["stopped"] is False and done.fields["iterations"] == 6
+    # The engine's INFO records are forwarded as log messages too.
+    logs = [m.fields for m in messages if m.type == "log"]
+    assert any("generating 'a red apple'" in entry["message"] for entry in logs)
+    assert all(entry["level"] in ("INFO", "WARNING") for entry in logs)
+
+
+def test_topology_and_updates_hold_only_the_optimized_object(full_run, reference):
+    _, messages, _, _ = full_run
+    snapshots, _ = reference
+    topology = decode_topology(next(m for m in messages if m.type == "topology"), 2)
+    assert list(topology) == [0]  # the frozen ground is not streamed
+    faces, uvs, uv_faces = topology[0]
+    ref = snapshots[2][0]
+    assert np.array_equal(faces, ref.faces) and np.array_equal(uv_faces, ref.uv_faces)
+    assert np.allclose(uvs, ref.uvs, atol=1e-6)
+    for update in (m for m in messages if m.type in ("update", "done")):
+        states = decode_state(update, 2)
+        assert [s.index for s in states] == [0]
+        assert len(states[0].vertices) == faces.max() + 1
+
+
+def test_vertices_come_back_in_object_space(full_run, reference):
+    _, messages, _, _ = full_run
+    snapshots, result = reference
+    updates = [m for m in messages if m.type == "update"]
+    for update in updates:
+        (state,) = decode_state(update, 2)
+        expected = snapshots[update.fields["iteration"]][0].vertices
+        assert np.allclose(state.vertices, expected, atol=1e-4)
+    (final,) = decode_state(messages[-1], 2)
+    assert np.allclose(final.vertices, result.objects[0].vertices, atol=1e-4)
+    # Near the template's unit sphere at the origin, not the world's radius-2 one at (1,-2,.5).
+    radii = np.linalg.norm(final.vertices, axis=1)
+    assert 0.8 < radii.min() and radii.max() < 1.1
+    assert np.abs(final.vertices.mean(axis=0)).max() < 0.05
+
+
+def mean_of_2x2_blocks(image: np.ndarray) -> np.ndarray:
+    return (image[0::2, 0::2] + image[1::2, 0::2] + image[0::2, 1::2] + image[1::2, 1::2]) / 4
+
+
+def with_alpha(image: np.ndarray) -> np.ndarray:
+    return np.concatenate([image, np.ones((*image.shape[:2], 1))], axis=-1)
+
+
+def test_maps_follow_maps_every_and_maps_res_bottom_row_first(full_run, reference):
+    _, messages, _, _ = full_run
+    snapshots, result = reference
+    updates = [m for m in messages if m.type == "update"]
+    has_maps = [decode_state(m, 2)[0].albedo is not None for m in updates]
+    assert has_maps == [True, False, True]  # the first update, then every 2nd
+    for update in (updates[0], updates[2]):
+        (state,) = decode_state(update, 2)
+        ref = snapshots[update.fields["iteration"]][0]
+        assert state.albedo.shape == state.normal.shape == (8, 8, 4)
+        assert np.allclose(state.albedo, mean_of_2x2_blocks(ref.albedo)[::-1], atol=1e-5)
+        normal = with_alpha(mean_of_2x2_blocks(ref.normal_map))[::-1]
+        assert np.allclose(state.normal, normal, atol=1e-5)
+    (done,) = decode_state(messages[-1], 2)
+    final = result.objects[0]
+    assert done.albedo.shape == done.normal.shape == (16, 16, 4)  # texture_res, full size
+    assert np.allclose(done.albedo, final.albedo[::-1], atol=1e-5)
+    assert np.allclose(done.normal, with_alpha(final.normal_map)[::-1], atol=1e-5)
+    assert not np.allclose(done.albedo, final.albedo, atol=1e-3)  # the flip is not a no-op
+
+
+# --------------------------------------------------------------------------------------------
+# Stopping, and Blender going away
+
+
+def test_stop_ends_the_run_with_done(tiny_model, tmp_path):
+    child = Child(tmp_path)
+    child.start(request(tiny_model, iterations=300))
+    child.until("update")
+    child.send("stop")
+    messages = child.rest()
+    assert child.wait() == 0, child.stderr
+    done = messages[-1]
+    assert done.type == "done" and done.fields["stopped"] is True
+    assert done.fields["iterations"] < 20
+    (state,) = decode_state(done, 2)
+    assert state.albedo.shape == (16, 16, 4)
+    logs = [m.fields["message"] for m in messages if m.type == "log"]
+    assert any("stopped at iteration" in line for line in logs)
+
+
+def test_blender_going_away_ends_the_worker_quietly(tiny_model, tmp_path):
+    child = Child(tmp_path, threaded=False)
+    watchdog = threading.Timer(120, child.proc.kill)
+    watchdog.start()
+    try:
+        child.start(request(tiny_model, iterations=300))
+        while read_message(child.proc.stdout, types=WORKER_TO_BLENDER).type != "update":
+            pass
+        closed = time.monotonic()
+        child.proc.stdin.close()
+        child.proc.stdout.close()  # its next frame meets a broken pipe
+        returncode = child.wait(timeout=30)
+        took = time.monotonic() - closed
+    finally:
+        watchdog.cancel()
+    assert took < 5.0, f"the worker took {took:.1f} s to exit"
+    assert returncode == 1
+    assert "Traceback" not in child.stderr and "BrokenPipe" not in child.stderr
+    assert "stdin closed: stopping the run" in child.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input
+
+
+def test_a_malformed_frame_during_the_run_is_an_input_error(tiny_model, tmp_path):
+    child = Child(tmp_path)
+    child.start(request(tiny_model, iterations=300))
+    child.until("progress")
+    child.proc.stdin.write(b"\x05\x00\x00\x00{bad}")
+    child.proc.stdin.flush()
+    last = frames(child.rest())[-1]
+    assert child.wait() == 2
+    assert last.type == "error" and last.fields["kind"] == "input"
+    assert "not valid JSON" in last.fields["message"]
+
+
+def non_manifold() -> ObjectSpec:
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], float)
+    faces = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])
+    return ObjectSpec("Bad Mesh.002", vertices, faces, np.eye(4))
+
+
+def flattened_sphere() -> ObjectSpec:
+    spec = sphere_spec()
+    spec.name, spec.matrix_world = "Flat Sphere", np.diag([1.0, 1.0, 0.0, 1.0])
+    return spec
+
+
+@pytest.mark.parametrize(
+    ("objects", "config", "expected"),
+    [
+        ([sphere_spec(), non_manifold()], {}, ["'Bad Mesh.002'", "shared by 3 faces"]),
+        ([flattened_sphere()], {}, ["'Flat Sphere'", "singular"]),
+        (None, {"iterationz": 3}, ["unknown config keys", "iterationz"]),
+        (None, {"batch": 0}, ["batch must be at least 1"]),
+    ],
+)
+def test_bad_input_is_an_input_error_naming_the_culprit(tmp_path, objects, config, expected):
+    child = Child(tmp_path)
+    child.start(request("unused", objects, **config))
+    messages = frames(child.rest())
+    assert child.wait() == 2
+    assert [m.type for m in messages] == ["error"]
+    assert messages[0].fields["kind"] == "input"
+    for text in expected:
+        assert text in messages[0].fields["message"]
+
+
+def start_frame() -> bytes:
+    return encode("start", *encode_start(request("unused")))
+
+
+@pytest.mark.parametrize(
+    ("data", "expected"),
+    [
+        (b"\xff\xff\xff\xff", "over the limit"),
+        (start_frame()[:-100], "truncated data of array"),
+        (b"\x05\x00\x00\x00{bad}", "not valid JSON"),
+        (encode("stop"), "first message must be 'start'"),
+    ],
+    ids=["huge-header", "truncated", "garbage", "stop-first"],
+)
+def test_a_malformed_first_frame_is_an_input_error(tmp_path, data, expected):
+    child = Child(tmp_path)
+    child.proc.stdin.write(data)
+    child.proc.stdin.close()
+    messages = frames(child.rest())
+    assert child.wait() == 2
+    assert [m.type for m in messages] == ["error"]
+    assert messages[0].fields["kind"] == "input" and expected in messages[0].fields["message"]
+
+
+# --------------------------------------------------------------------------------------------
+# The pieces, in-process
+
+
+STRAY_OUTPUT = """
+import os, sys
+from clipmesh.protocol import write_message
+from clipmesh.worker.run import take_std_streams
+
+frames_in, frames_out = take_std_streams()
+print("stray print")
+os.write(1, b"stray fd write\\n")
+os.system("echo stray child process")
+write_message(frames_out, "log", {"level": "INFO", "message": "one"})
+sys.stdout.write("stray sys.stdout\\n")
+sys.stdout.flush()
+stdin_text = sys.stdin.read()  # a library reading stdin gets nothing
+write_message(frames_out, "log", {"level": "INFO", "message": frames_in.read().decode()})
+write_message(frames_out, "log", {"level": "INFO", "message": repr(stdin_text)})
+"""
+
+
+def test_stray_output_cannot_reach_the_frame_stream():
+    result = subprocess.run(
+        [sys.executable, "-c", STRAY_OUTPUT],
+        input=b"the frames",
+        capture_output=True,
+        cwd=ROOT,
+        env=ENV,
+        timeout=60,
+    )
+    assert result.returncode == 0, result.stderr.decode()
+    messages = list(iter_messages(BytesIO(result.stdout)))  # every byte belongs to a frame
+    assert [m.fields["message"] for m in messages] == ["one", "the frames", "''"]
+    for line in ("stray print", "stray fd write", "stray child process", "stray sys.stdout"):
+        assert line in result.stderr.decode()
+
+
+def test_area_downsample_matches_supersampled_block_means():
+    rng = np.random.default_rng(1)
+    image = rng.random((6, 9, 3))
+    small = area_downsample(image, 4)
+    assert small.shape == (3, 4, 3)  # the larger side 4, the other in proportion
+    # Exact area means: repeat each pixel so that both grids align, then average blocks.
+    fine = np.repeat(np.repeat(image, 3, axis=0), 4, axis=1)  # 18 x 36
+    expected = fine.reshape(3, 6, 4, 9, 3).mean(axis=(1, 3))
+    assert np.allclose(small, expected)
+    square = rng.random((16, 16, 4))
+    assert np.allclose(area_downsample(square, 8), mean_of_2x2_blocks(square))
+    assert area_downsample(square, 16) is square
+
+
+def test_scene_from_request_local_vertices_and_fixed_maps():
+    image = np.random.default_rng(2).random((4, 6, 4))
+    plane = grid(2, 2)
+    with_uvs = ObjectSpec(
+        "Mapped", plane.vertices, plane.faces, np.eye(4), trainable=(), uvs=plane.uvs,
+        uv_faces=plane.uv_faces, albedo=image,
+    )  # fmt: skip
+    without_uvs = ObjectSpec(
+        "Unmapped", plane.vertices, plane.faces, np.eye(4), trainable=(), albedo=image,
+        color=(0.1, 0.2, 0.3, 1.0),
+    )  # fmt: skip
+    image_only = ObjectSpec("Image only", plane.vertices, plane.faces, np.eye(4), (), albedo=image)
+    req = StartRequest("x", [sphere_spec(), with_uvs, without_uvs, image_only, plane_spec()])
+    sphere, mapped, unmapped, image_only, ground = scene_from_request(req).objects
+    assert np.allclose(sphere.vertices, uv_sphere().vertices)
+    assert np.allclose(sphere.world_vertices(), sphere_spec().vertices)
+    assert sphere.trainable == {"vertices", "texture", "normal_map"} and sphere.albedo is None
+    assert np.array_equal(mapped.albedo, image) and np.array_equal(mapped.uvs, plane.uvs)
+    assert np.allclose(unmapped.albedo, [0.1, 0.2, 0.3, 1.0]) and unmapped.frozen
+    assert np.allclose(image_only.albedo, image.reshape(-1, 4).mean(axis=0))
+    assert np.allclose(ground.albedo, [0.2, 0.6, 0.3, 1.0]) and ground.albedo.shape[:2] == (4, 4)
+
+
+def test_config_from_request_applies_preset_overrides_and_preview():
+    req = request("m", iterations=9)
+    config = config_from_request(req)
+    assert (config.iterations, config.batch, config.progress_every) == (9, 2, 2)
+    assert config.clip_models == (("m", None),)
+    assert config.lr_decay == preset("draft").lr_decay
+    req.preview = Preview(every=0)
+    with pytest.raises(ValueError, match=r"preview\.every"):
+        config_from_request(req)
+
+
+def run_in_process(req: StartRequest) -> tuple[int, list[Message]]:
+    """A ``Worker`` on in-memory streams: the exit code and what it sent. Its stdin ends right
+    after ``start``, so a run that gets as far as a progress report stops there."""
+    frames_out = BytesIO()
+    code = Worker(BytesIO(encode("start", *encode_start(req))), frames_out).run()
+    return code, list(iter_messages(BytesIO(frames_out.getvalue())))
+
+
+def test_a_numerical_failure_sends_the_last_good_state_then_error(
+    tiny_model, reference, monkeypatch
+):
+    _, result = reference
+
+    def unstable(scene, config, on_progress=None):
+        raise NumericalError("3 non-finite steps in a row", result)
+
+    monkeypatch.setattr("clipmesh.optim.loop.generate", unstable)
+    code, messages = run_in_process(request(tiny_model))
+    assert code == 1
+    assert [m.type for m in messages] == ["topology", "update", "error"]
+    (state,) = decode_state(messages[1], 2)
+    assert np.allclose(state.vertices, result.objects[0].vertices, atol=1e-6)
+    assert np.allclose(state.albedo, result.objects[0].albedo[::-1], atol=1e-6)  # full size
+    assert messages[2].fields["kind"] == "numerical"
+    assert "non-finite" in messages[2].fields["message"]
+
+
+def test_missing_weights_offline_are_an_offline_error(tmp_path, monkeypatch):
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_CACHE", str(tmp_path / "hf"))
+    req = request("unused")
+    req.config["clip_models"] = [["ViT-B-32", "openai"]]
+    code, messages = run_in_process(req)
+    assert code == 1
+    assert [m.type for m in messages] == ["error"]
+    error = messages[0].fields
+    assert error["kind"] == "offline" and "ViT-B-32" in error["message"]
+    assert str(tmp_path / "hf") in error["message"]  # where to put the file
+
+
+def test_other_failures_are_internal_errors_with_the_traceback():
+    code, messages = run_in_process(request("no-such-clip-model"))
+    assert code == 1
+    assert [m.type for m in messages] == ["error"]
+    error = messages[0].fields
+    assert error["kind"] == "internal" and "no-such-clip-model" in error["message"]
+    assert error["traceback"].startswith("Traceback") and "generate" in error["traceback"]
