@@ -410,7 +410,7 @@ class Session:
         self.worker.close()
         tail = self.worker.log_tail(8)
         text = f"Generation failed: {reason}"
-        if tail and kind not in ("input", "offline"):
+        if tail and kind not in ("input", "setup", "offline"):
             text += "\nLast worker log lines:\n" + "\n".join(tail)
         self._end("failed", text)
 

@@ -2,16 +2,16 @@
 
     blender --background scene.blend --python scripts/generate.py -- \\
         --prompt "a wooden chair" --objects Chair --frozen Floor --out result.blend \\
-        [--glb result.glb]
+        [--glb result.glb] [--preview result.png]
 
 or the same with plain Python and the bpy module (``--scene`` opens the .blend)::
 
     python scripts/generate.py --scene scene.blend --prompt "a wooden chair" --out result.blend
 
-Without ``--objects`` the paper's template sphere is added at the origin and optimized. The
-run is the same session the panel drives (``clipmesh_addon.session``), pumped in a loop since
-timers do not fire in background mode. Exit codes: 0 done (or stopped), 1 the run failed,
-2 bad arguments or objects.
+Without ``--objects`` the paper's template sphere is added at the origin and optimized; without
+a .blend, the scene starts empty. The run is the same session the panel drives
+(``clipmesh_addon.session``), pumped in a loop since timers do not fire in background mode.
+Exit codes: 0 done (or stopped), 1 the run failed, 2 bad arguments or objects.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--frozen", nargs="*", default=[], help="objects that give context")
     parser.add_argument("--out", type=Path, required=True, help="the .blend to write")
     parser.add_argument("--glb", type=Path, help="also export the optimized objects as .glb")
+    parser.add_argument("--preview", type=Path, help="also render a preview .png (Cycles)")
     parser.add_argument("--preset", choices=("draft", "standard", "paper"), default="draft")
     for name in ("iterations", "batch", "render_res", "texture_res", "seed", "preview_every"):
         parser.add_argument("--" + name.replace("_", "-"), dest=name, type=int)
@@ -122,6 +123,9 @@ def main(argv: list[str]) -> int:
     args = parse_args(argv)
     if args.scene is not None:
         bpy.ops.wm.open_mainfile(filepath=str(args.scene))
+    elif not bpy.data.filepath:
+        # No .blend given: an empty scene, not the startup file's cube, camera and light.
+        bpy.ops.wm.read_factory_settings(use_empty=True)
     extension = load_extension()
     session_module = extension.clipmesh_addon.session
     worker_env = extension.clipmesh_addon.worker_env
@@ -156,6 +160,12 @@ def main(argv: list[str]) -> int:
         args.glb.parent.mkdir(parents=True, exist_ok=True)
         export_glb(args.glb.resolve(), optimized)
         print(f"wrote {args.glb}")
+    if args.preview is not None and status.state != "failed":
+        args.preview.parent.mkdir(parents=True, exist_ok=True)
+        # Not imported by the extension itself: only headless runs render previews.
+        preview = importlib.import_module(extension.__name__ + ".clipmesh_addon.preview_render")
+        preview.render_preview(objects, args.preview)
+        print(f"wrote {args.preview}")
     return 1 if status.state == "failed" else 0
 
 

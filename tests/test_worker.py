@@ -479,7 +479,7 @@ def test_a_numerical_failure_sends_the_last_good_state_then_error(
 ):
     _, result = reference
 
-    def unstable(scene, config, on_progress=None):
+    def unstable(scene, config, on_progress=None, guidance=None):
         raise NumericalError("3 non-finite steps in a row", result)
 
     monkeypatch.setattr("clipmesh.optim.loop.generate", unstable)
@@ -506,10 +506,23 @@ def test_missing_weights_offline_are_an_offline_error(tmp_path, monkeypatch):
     assert str(tmp_path / "hf") in error["message"]  # where to put the file
 
 
-def test_other_failures_are_internal_errors_with_the_traceback():
+def test_an_unknown_clip_model_is_an_input_error():
     code, messages = run_in_process(request("no-such-clip-model"))
+    assert code == 2
+    assert [m.type for m in messages] == ["error"]
+    error = messages[0].fields
+    assert error["kind"] == "input" and "no-such-clip-model" in error["message"]
+    assert not error["traceback"]
+
+
+def test_other_failures_are_internal_errors_with_the_traceback(tiny_model, monkeypatch):
+    def broken(scene, config, on_progress=None, guidance=None):
+        raise RuntimeError("a bug in the engine")
+
+    monkeypatch.setattr("clipmesh.optim.loop.generate", broken)
+    code, messages = run_in_process(request(tiny_model))
     assert code == 1
     assert [m.type for m in messages] == ["error"]
     error = messages[0].fields
-    assert error["kind"] == "internal" and "no-such-clip-model" in error["message"]
-    assert error["traceback"].startswith("Traceback") and "generate" in error["traceback"]
+    assert error["kind"] == "internal" and "a bug in the engine" in error["message"]
+    assert error["traceback"].startswith("Traceback") and "broken" in error["traceback"]

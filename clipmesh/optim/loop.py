@@ -32,7 +32,15 @@ from .config import Config
 from .losses import laplacian_weight, lr_factor
 from .state import ObjectState, scene_mesh
 
-__all__ = ["NumericalError", "ObjectResult", "Progress", "Result", "generate", "pick_device"]
+__all__ = [
+    "NumericalError",
+    "ObjectResult",
+    "Progress",
+    "Result",
+    "generate",
+    "load_guidance",
+    "pick_device",
+]
 
 log = logging.getLogger(__name__)
 
@@ -107,6 +115,18 @@ def pick_device(name: str) -> torch.device:
     return torch.device("cpu")
 
 
+def load_guidance(config: Config):
+    """The ``ClipGuidance`` of ``config.clip_models`` on the configured device.
+
+    Raises ``OfflineError`` when weights are missing offline, ``ValueError`` /
+    ``FileNotFoundError`` for a model name or weights file that does not exist.
+    """
+    from ..guidance import ClipGuidance, ModelSpec
+
+    specs = [ModelSpec(name, tag) for name, tag in config.clip_models]
+    return ClipGuidance(specs, device=pick_device(config.device))
+
+
 @dataclass
 class _Run:
     """Everything that changes during a run (and goes into checkpoints)."""
@@ -152,9 +172,7 @@ def generate(
     if config.clip_weight <= 0 and not prior_active:
         raise ValueError("clip_weight is 0 and there is no prior loss: nothing guides the run")
     if guidance is None:
-        from ..guidance import ClipGuidance, ModelSpec
-
-        guidance = ClipGuidance([ModelSpec(n, t) for n, t in config.clip_models], device=device)
+        guidance = load_guidance(config)
     rng = np.random.default_rng(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     states = [ObjectState.build(obj, config, device, rng) for obj in scene.objects]

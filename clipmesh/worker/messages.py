@@ -27,8 +27,9 @@ layout, so that applying them is one ``foreach_set`` each)
     ``Preview.maps_every`` updates, ``albedo`` and ``normal`` [h,w,4] float32 pixels.
     ``done``: as ``update`` with the maps always present at full resolution, plus ``stopped``
     (the user stopped the run) and ``iterations`` (how many ran).
-    ``error``: ``message``, ``kind`` (``input``, ``offline``, ``numerical`` or ``internal``),
-    ``traceback``.
+    ``error``: ``message``, ``kind`` (``input``: the scene or settings; ``setup``: the worker's
+    Python lacks a dependency; ``offline``: weights missing offline; ``numerical``;
+    ``internal``: a bug, with its ``traceback``).
     ``log``: ``level``, ``message``.
 """
 
@@ -61,7 +62,7 @@ __all__ = [
 #: What an object may optimize (the engine's ``scene.TRAINABLE``, spelled out here because this
 #: module must not import the engine).
 TRAINABLE_PARTS = ("vertices", "texture", "normal_map")
-ERROR_KINDS = ("input", "offline", "numerical", "internal")
+ERROR_KINDS = ("input", "setup", "offline", "numerical", "internal")
 
 
 @dataclass

@@ -416,17 +416,29 @@ class Worker:
         return self._generate(scene, config)
 
     def _generate(self, scene: Scene, config: Config) -> int:
-        from ..guidance import OfflineError
-        from ..optim.loop import NumericalError, generate
-
         try:
-            result = generate(scene, config, on_progress=self.on_progress)
+            from ..guidance import OfflineError
+            from ..optim.loop import NumericalError, generate, load_guidance
+        except ModuleNotFoundError as error:
+            return self.fail("setup", _missing_module(error))
+        try:
+            # Loaded first, so that a model name or weights file that does not exist is the
+            # user's input to fix, not an internal error with a traceback.
+            guidance = load_guidance(config)
+        except OfflineError as error:
+            return self.fail("offline", str(error))
+        except (ValueError, FileNotFoundError) as error:
+            return self.fail("input", f"cannot load the CLIP model: {error}")
+        try:
+            result = generate(scene, config, on_progress=self.on_progress, guidance=guidance)
         except _Gone:
             raise
         except OfflineError as error:
             return self.fail("offline", str(error))
         except MeshError as error:  # e.g. UVs the limit surface cannot use
             return self.fail("input", str(error))
+        except ModuleNotFoundError as error:  # xatlas and scipy load on first use
+            return self.fail("setup", _missing_module(error))
         except NumericalError as error:
             # No ``done`` follows: this last good state is what Blender keeps, maps in full.
             self.send_update(error.result.iterations, error.result.objects, True, full_size=True)
@@ -439,6 +451,14 @@ class Worker:
         log.info("done: %d iterations%s", result.iterations, " (stopped)" if result.stopped else "")
         self.send_done(result)
         return EXIT_DONE
+
+
+def _missing_module(error: ModuleNotFoundError) -> str:
+    return (
+        f"the worker's Python ({sys.executable}) cannot import {error.name!r}: install the "
+        "engine's dependencies (CLIP-Mesh preferences: Install Dependencies) or name a worker "
+        "Python that has them"
+    )
 
 
 def main() -> int:

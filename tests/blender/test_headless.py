@@ -59,13 +59,23 @@ def test_headless_run_writes_the_blend_and_a_glb_blender_reads_back(
     bpy, extension, scene_file, tiny_model, worker_python, tmp_path
 ):
     out, glb = tmp_path / "out" / "result.blend", tmp_path / "out" / "result.glb"
+    preview = tmp_path / "out" / "result.png"
     result = _generate(
         scene_file, tiny_model, worker_python, tmp_path,
         "--objects", "Ball", "--frozen", "Stand", "--out", str(out), "--glb", str(glb),
+        "--preview", str(preview),
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
     assert "iteration 4/4" in result.stdout
     assert out.is_file() and glb.is_file()
+
+    image = bpy.data.images.load(str(preview))
+    assert tuple(image.size) == (256, 256)
+    rgb = np.empty(256 * 256 * 4, np.float32)
+    image.pixels.foreach_get(rgb)
+    rgb = rgb.reshape(256, 256, 4)[..., :3]
+    background = rgb[-1, 0]  # the top-left corner: the grey world
+    assert (np.abs(rgb - background).max(-1) > 0.05).mean() > 0.05  # the objects are in view
 
     bpy.ops.wm.open_mainfile(filepath=str(out))
     ball = bpy.data.objects["Ball"]

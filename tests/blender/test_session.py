@@ -316,3 +316,23 @@ def test_unregister_ends_the_worker(bpy, scene, extension, session_module, worke
         assert session.worker.returncode is not None
     finally:
         extension.register()
+
+
+def test_a_worker_python_without_torch_says_how_to_fix_it(
+    bpy, scene, session_module, worker, tmp_path, monkeypatch
+):
+    # A `torch` that cannot be imported, ahead of the real one on the worker's path: the worker
+    # Python of a user who has not installed the dependencies yet.
+    fake = tmp_path / "no-torch" / "torch"
+    fake.mkdir(parents=True)
+    (fake / "__init__.py").write_text(
+        "raise ModuleNotFoundError(\"No module named 'torch'\", name='torch')\n"
+    )
+    monkeypatch.setenv("PYTHONPATH", str(fake.parent))
+    sphere = _sphere(bpy, level=0)
+    original = sphere.data
+    _, status = _run(session_module, bpy, [sphere], worker)
+    assert status.state == "failed"
+    assert "'torch'" in status.message and "Install Dependencies" in status.message
+    assert "Traceback" not in status.message and "Last worker log lines" not in status.message
+    assert sphere.data == original
