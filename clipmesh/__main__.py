@@ -7,34 +7,13 @@ Commands:
 
 from __future__ import annotations
 
-import argparse
-import logging
-import sys
-
 from .cli import generate, limit_surface
-
-log = logging.getLogger("clipmesh")
+from .cli import main as _main
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m clipmesh",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("-q", "--quiet", action="store_true", help="only print errors")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for command in (limit_surface, generate):
-        command.add_parser(sub)
-    args = parser.parse_args(argv)
-    logging.basicConfig(
-        level=logging.ERROR if args.quiet else logging.INFO, format="%(message)s", stream=sys.stderr
-    )
-    try:
-        return args.run(args)
-    except (OSError, ValueError) as error:
-        log.error("error: %s", error)
-        return 2
+    """Parse ``argv`` and run the command; the exit code."""
+    return _main("python -m clipmesh", __doc__, (limit_surface, generate), argv)
 
 
 if __name__ == "__main__":

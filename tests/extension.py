@@ -4,6 +4,7 @@
 imports) run the very same loader as the in-process tests.
 """
 
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -49,3 +50,13 @@ def run_python(code: str, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-c", code, *args], cwd=ROOT, capture_output=True, text=True, timeout=120
     )
+
+
+def blender_scripts() -> Path:
+    """The scripts folder of this interpreter's bpy module (bpy/4.2/scripts, bpy/5.0/scripts,
+    ...), found without importing bpy."""
+    spec = importlib.util.find_spec("bpy")
+    assert spec is not None and spec.submodule_search_locations, "the bpy module is not installed"
+    scripts = sorted(Path(spec.submodule_search_locations[0]).glob("*/scripts"))
+    assert scripts, "the bpy module has no scripts folder"
+    return scripts[-1]

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from extension import load_extension, unload_extension
 
 TESTS = Path(__file__).resolve().parents[1]
 
@@ -22,6 +23,22 @@ def bpy():
     import bpy  # a test dependency (pyproject.toml): missing it is a failure, not a skip
 
     return bpy
+
+
+@pytest.fixture(scope="module")
+def extension(bpy, request):
+    """The repository loaded as an extension package under the test module's ``EXT_NAME``
+    (each module its own, so that none shares or deletes another's modules), registered when
+    the module sets ``REGISTER = True``."""
+    name = request.module.EXT_NAME
+    register = getattr(request.module, "REGISTER", False)
+    module = load_extension(name)
+    if register:
+        module.register()
+    yield module
+    if register:
+        module.unregister()
+    unload_extension(name)
 
 
 @pytest.fixture(scope="session")

@@ -6,23 +6,13 @@ session imported earlier can hide an import.
 """
 
 import atexit
-import importlib.util
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
-from extension import LOAD_EXTENSION, ROOT, load_extension, run_python, unload_extension
+from extension import LOAD_EXTENSION, ROOT, run_python
 
 # The name the extension package is loaded under. Blender uses "bl_ext.<repo>.clipmesh"; any
 # name other than the engine's "clipmesh" does here.
 EXT_NAME = "clipmesh_extension_under_test"
-
-
-@pytest.fixture(scope="session")
-def extension(bpy):
-    yield load_extension(EXT_NAME)
-    unload_extension(EXT_NAME)
 
 
 # The types whose properties an add-on typically extends (bpy.types.Scene.clipmesh = ...).
@@ -165,29 +155,3 @@ def test_engine_geometry_imports_neither_torch_nor_bpy():
     result = run_python(code)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip().splitlines()[-1] == "[]", result.stdout + result.stderr
-
-
-def _bpy_scripts_dir() -> Path:
-    spec = importlib.util.find_spec("bpy")
-    assert spec is not None and spec.submodule_search_locations, "the bpy module is not installed"
-    scripts = sorted(Path(spec.submodule_search_locations[0]).glob("*/scripts"))
-    assert scripts, "the bpy module has no scripts directory"
-    return scripts[-1]
-
-
-@pytest.mark.blender
-def test_blender_validates_the_manifest():
-    scripts = _bpy_scripts_dir()
-    blender_ext = scripts / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
-    # Without --valid-tags the command-line tool skips the tag check; Blender's own
-    # `blender --command extension validate` uses this list.
-    tags = scripts / "modules" / "_bpy_internal" / "extensions" / "tags.py"
-    assert blender_ext.is_file(), blender_ext
-    assert tags.is_file(), tags
-    result = subprocess.run(
-        [sys.executable, str(blender_ext), "validate", "--valid-tags", str(tags), str(ROOT)],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert result.returncode == 0, result.stdout + result.stderr

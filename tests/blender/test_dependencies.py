@@ -15,23 +15,10 @@ import tomllib
 from pathlib import Path
 
 import pytest
-from extension import ROOT, load_extension, unload_extension
+from extension import ROOT
 
 # Not another test module's name, so that no two of them share (or delete) a module.
 EXT_NAME = "clipmesh_extension_dependencies_test"
-
-
-@pytest.fixture(scope="module")
-def bpy():
-    import bpy
-
-    return bpy
-
-
-@pytest.fixture(scope="module")
-def extension(bpy):
-    yield load_extension(EXT_NAME)
-    unload_extension(EXT_NAME)
 
 
 @pytest.fixture(scope="module")

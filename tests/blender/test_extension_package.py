@@ -8,7 +8,6 @@ Blender's command-line tool (``blender_ext.py``) comes from the bpy module runni
 checks its own build and install. The manifest itself is validated in test_addon.py.
 """
 
-import importlib.util
 import json
 import os
 import subprocess
@@ -18,7 +17,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
-from extension import LOAD_EXTENSION, ROOT
+from extension import LOAD_EXTENSION, ROOT, blender_scripts
 
 MANIFEST = tomllib.loads((ROOT / "blender_manifest.toml").read_text(encoding="utf-8"))
 # The folders Blender and the worker need: the Blender side, its operators, the engine (the
@@ -49,18 +48,9 @@ DEVELOPMENT = {
 REPOSITORY = "user_default"
 
 
-def _blender_scripts() -> Path:
-    """The scripts folder of the bpy module this interpreter has (found without importing bpy)."""
-    spec = importlib.util.find_spec("bpy")
-    assert spec is not None and spec.submodule_search_locations, "the bpy module is not installed"
-    scripts = sorted(Path(spec.submodule_search_locations[0]).glob("*/scripts"))
-    assert scripts, "the bpy module has no scripts folder"
-    return scripts[-1]
-
-
 def _blender_ext(*args: str | Path) -> subprocess.CompletedProcess:
     """Run Blender's extension command-line tool with this interpreter."""
-    tool = _blender_scripts() / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
+    tool = blender_scripts() / "addons_core" / "bl_pkg" / "cli" / "blender_ext.py"
     assert tool.is_file(), tool
     return subprocess.run(
         [sys.executable, str(tool), *map(str, args)],
@@ -88,7 +78,7 @@ def built_zip(bpy, tmp_path_factory) -> Path:
     """The extension zip, built as ``make extension`` builds it (into a temporary folder)."""
     output = tmp_path_factory.mktemp("dist")
     # Blender's own `blender --command extension build` checks the tags against this list.
-    tags = _blender_scripts() / "modules" / "_bpy_internal" / "extensions" / "tags.py"
+    tags = blender_scripts() / "modules" / "_bpy_internal" / "extensions" / "tags.py"
     result = _blender_ext(
         "build", "--source-dir", ROOT, "--output-dir", output, "--valid-tags", tags
     )
@@ -146,8 +136,18 @@ def test_zip_ships_every_file_of_each_package(zip_names, folder):
 
 
 @pytest.mark.blender
+def test_blender_validates_the_manifest():
+    # Without --valid-tags the command-line tool skips the tag check; Blender's own
+    # `blender --command extension validate` uses this list.
+    tags = blender_scripts() / "modules" / "_bpy_internal" / "extensions" / "tags.py"
+    assert tags.is_file(), tags
+    result = _blender_ext("validate", "--valid-tags", tags, ROOT)
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+@pytest.mark.blender
 def test_blender_validates_the_built_zip(built_zip):
-    # The manifest as packed (test_addon.py validates the source tree's).
+    # The manifest as packed.
     result = _blender_ext("validate", built_zip)
     assert result.returncode == 0, result.stdout + result.stderr
 

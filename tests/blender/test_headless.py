@@ -10,20 +10,11 @@ import sys
 
 import numpy as np
 import pytest
-from extension import ROOT, load_extension, unload_extension
+from extension import ROOT
 
 EXT_NAME = "clipmesh_extension_headless_test"
+REGISTER = True
 pytestmark = [pytest.mark.blender, pytest.mark.slow]
-
-
-@pytest.fixture(scope="module")
-def extension(bpy):
-    """Registered here only to read the run's settings back from the saved file."""
-    module = load_extension(EXT_NAME)
-    module.register()
-    yield module
-    module.unregister()
-    unload_extension(EXT_NAME)
 
 
 @pytest.fixture

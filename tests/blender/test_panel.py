@@ -9,19 +9,10 @@ import importlib
 from types import SimpleNamespace
 
 import pytest
-from extension import load_extension, unload_extension
 
 EXT_NAME = "clipmesh_extension_panel_test"
+REGISTER = True
 pytestmark = pytest.mark.blender
-
-
-@pytest.fixture(scope="module")
-def extension(bpy):
-    module = load_extension(EXT_NAME)
-    module.register()
-    yield module
-    module.unregister()
-    unload_extension(EXT_NAME)
 
 
 @pytest.fixture

@@ -13,23 +13,10 @@ import sys
 from pathlib import Path
 
 import pytest
-from extension import ROOT, load_extension, unload_extension
+from extension import ROOT
 
 # Not another test module's name, so that no two of them share (or delete) a module.
 EXT_NAME = "clipmesh_extension_preferences_test"
-
-
-@pytest.fixture(scope="module")
-def bpy():
-    import bpy
-
-    return bpy
-
-
-@pytest.fixture(scope="module")
-def extension(bpy):
-    yield load_extension(EXT_NAME)
-    unload_extension(EXT_NAME)
 
 
 @pytest.fixture(scope="module")

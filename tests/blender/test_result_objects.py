@@ -12,9 +12,10 @@ import sys
 
 import numpy as np
 import pytest
-from extension import ROOT, load_extension, unload_extension
+from extension import ROOT
 
 EXT_NAME = "clipmesh_extension_result_objects_test"
+REGISTER = True
 
 SMALL_BENCH = ("--vertices", "100", "--map-res", "8", "--repeats", "2")
 
@@ -26,19 +27,8 @@ FACES = np.array(
 
 
 @pytest.fixture(scope="module")
-def bpy():
-    import bpy
-
-    return bpy
-
-
-@pytest.fixture(scope="module")
-def ro(bpy):
-    extension = load_extension(EXT_NAME)
-    extension.register()
-    yield importlib.import_module(EXT_NAME + ".clipmesh_addon.result_objects")
-    extension.unregister()
-    unload_extension(EXT_NAME)
+def ro(extension):
+    return importlib.import_module(EXT_NAME + ".clipmesh_addon.result_objects")
 
 
 @pytest.fixture

@@ -8,23 +8,10 @@ import importlib
 
 import numpy as np
 import pytest
-from extension import LOAD_EXTENSION, ROOT, load_extension, run_python, unload_extension
+from extension import LOAD_EXTENSION, ROOT, run_python
 
 # Not test_addon's name, so that the two test modules never share (or delete) a module.
 EXT_NAME = "clipmesh_extension_scene_arrays_test"
-
-
-@pytest.fixture(scope="module")
-def bpy():
-    import bpy
-
-    return bpy
-
-
-@pytest.fixture(scope="module")
-def extension(bpy):
-    yield load_extension(EXT_NAME)
-    unload_extension(EXT_NAME)
 
 
 @pytest.fixture(scope="module")

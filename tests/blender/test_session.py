@@ -16,21 +16,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from extension import load_extension, unload_extension
 
 EXT_NAME = "clipmesh_extension_session_test"
+REGISTER = True
 HERE = Path(__file__).resolve().parent
 
 pytestmark = pytest.mark.blender
-
-
-@pytest.fixture(scope="module")
-def extension(bpy):
-    module = load_extension(EXT_NAME)
-    module.register()
-    yield module
-    module.unregister()
-    unload_extension(EXT_NAME)
 
 
 @pytest.fixture(scope="module")
