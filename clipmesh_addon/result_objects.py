@@ -28,6 +28,7 @@ bpy and numpy only.
 
 from __future__ import annotations
 
+import json
 import logging
 from collections.abc import Sequence
 
@@ -56,6 +57,10 @@ UV_MAP_NAME = "UVMap"
 # before the run; the run (not the user) gave the original mesh its fake user.
 _SLOT_LINK_KEY = "clipmesh_slot0_object_link"
 _FAKE_USER_KEY = "clipmesh_original_fake_user"
+# The modifiers a run switched off: the rendered mesh is the evaluated one (modifiers applied),
+# so running them again on it would apply them twice (a Subdivision Surface would subdivide
+# the subdivided mesh). Restoring the original switches them back on.
+_MODIFIERS_KEY = "clipmesh_disabled_modifiers"
 
 # Neutral until the first maps arrive: light grey, and a flat normal ((0,0,1) stored as
 # (n + 1) / 2); a black normal map would tilt every normal.
@@ -192,6 +197,13 @@ def attach_result_mesh(
             obj[_FAKE_USER_KEY] = True
         settings.original_mesh = previous
         previous = None
+        disabled = []
+        for modifier in obj.modifiers:
+            if modifier.show_viewport or modifier.show_render:
+                disabled.append([modifier.name, modifier.show_viewport, modifier.show_render])
+                modifier.show_viewport = modifier.show_render = False
+        if disabled:
+            obj[_MODIFIERS_KEY] = json.dumps(disabled)
     elif previous == settings.original_mesh:
         previous = None  # restored by hand; nothing to clean up
     obj.data = mesh
@@ -225,6 +237,12 @@ def restore_original(obj: bpy.types.Object) -> bool:
         if obj.material_slots:
             obj.material_slots[0].link = "OBJECT"
         del obj[_SLOT_LINK_KEY]
+    if obj.get(_MODIFIERS_KEY):
+        for name, viewport, render in json.loads(obj[_MODIFIERS_KEY]):
+            modifier = obj.modifiers.get(name)
+            if modifier is not None:
+                modifier.show_viewport, modifier.show_render = viewport, render
+        del obj[_MODIFIERS_KEY]
     if result is not None and result != original:
         _remove_result_data(result)
     return True

@@ -240,6 +240,23 @@ def test_object_linked_material_slots_come_back(bpy, ro, scene):
 
 
 @pytest.mark.blender
+def test_modifiers_are_not_applied_twice_and_come_back_on_restore(bpy, ro, scene):
+    # The rendered mesh is the evaluated one: the object's modifiers must not run on it again.
+    obj = _user_object(bpy)
+    subsurf = obj.modifiers.new("Subdivision", "SUBSURF")
+    hidden = obj.modifiers.new("Hidden in viewport", "TRIANGULATE")
+    hidden.show_viewport = False
+    vertices, faces, uvs, uv_faces = _topology()
+    ro.attach_result_mesh(obj, faces, uvs, uv_faces, vertices)
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get()).to_mesh()
+    assert len(evaluated.vertices) == len(vertices) and len(evaluated.polygons) == len(faces)
+    assert not subsurf.show_viewport and not subsurf.show_render
+    assert ro.restore_original(obj)
+    assert subsurf.show_viewport and subsurf.show_render
+    assert not hidden.show_viewport and hidden.show_render  # each as the user had it
+
+
+@pytest.mark.blender
 def test_result_material_wiring(bpy, ro, scene):
     obj = _user_object(bpy)
     _, faces, uvs, uv_faces = _topology()
