@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import sys
 from pathlib import Path
 
@@ -54,10 +55,11 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
 
 
 def load_extension():
-    """The enabled CLIP-Mesh extension, or this folder's copy loaded and registered."""
+    """(the extension, whether this script registered it): the enabled CLIP-Mesh extension,
+    or this folder's copy, loaded and registered."""
     for name in list(sys.modules):
         if name.endswith(".clipmesh_addon.session") and hasattr(bpy.types.Scene, "clipmesh"):
-            return sys.modules[name.removesuffix(".clipmesh_addon.session")]
+            return sys.modules[name.removesuffix(".clipmesh_addon.session")], False
     spec = importlib.util.spec_from_file_location(
         PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
     )
@@ -65,7 +67,7 @@ def load_extension():
     sys.modules[PACKAGE] = module
     spec.loader.exec_module(module)
     module.register()
-    return module
+    return module, True
 
 
 def configure(settings, args: argparse.Namespace, config) -> None:
@@ -126,7 +128,17 @@ def main(argv: list[str]) -> int:
     elif not bpy.data.filepath:
         # No .blend given: an empty scene, not the startup file's cube, camera and light.
         bpy.ops.wm.read_factory_settings(use_empty=True)
-    extension = load_extension()
+    extension, registered_here = load_extension()
+    try:
+        return run(args, extension)
+    finally:
+        # The bpy 4.2 module crashes at exit when an extension is left registered.
+        if registered_here:
+            extension.unregister()
+
+
+def run(args: argparse.Namespace, extension) -> int:
+    """The run itself; the exit code."""
     session_module = extension.clipmesh_addon.session
     worker_env = extension.clipmesh_addon.worker_env
     configure(bpy.context.scene.clipmesh, args, extension.clipmesh.optim.config)
@@ -171,6 +183,12 @@ def main(argv: list[str]) -> int:
 
 if __name__ == "__main__":
     code = main(sys.argv)
-    # In Blender, sys.exit inside --python leaves Blender running the rest of its arguments;
-    # a non-zero code must reach the shell.
+    if not bpy.app.binary_path:
+        # The bpy module (plain Python): the bpy 4.2 module crashes while the interpreter shuts
+        # down after a glTF export (a segfault, exit code -11, after everything is written), so
+        # end here, with the run's own code, once the output streams are flushed.
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    # In Blender, sys.exit inside --python ends Blender with this code.
     sys.exit(code)
