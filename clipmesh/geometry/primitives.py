@@ -234,6 +234,25 @@ def _disc(z: float, radius: float, segments: int, rings: int, up: bool):
     return _patch(surface, segments, rings)
 
 
+def _frustum(
+    bottom: float, top: float, height: float, segments: int, rows: int, cap_rings: int
+) -> TriangleMesh:
+    """A closed solid of revolution around Z: radius ``bottom`` at z = -height/2 tapering
+    linearly to ``top`` at +height/2 (0: an apex), with flat caps where the radius is not 0."""
+    h = height / 2
+
+    def side(u, v):
+        phi = 2 * np.pi * u
+        r = bottom + (top - bottom) * v
+        return np.stack([r * np.cos(phi), r * np.sin(phi), -h + height * v])
+
+    parts = [_patch(side, segments, rows)]
+    if top > 0:
+        parts.append(_disc(h, top, segments, cap_rings, up=True))
+    parts.append(_disc(-h, bottom, segments, cap_rings, up=False))
+    return _weld(parts)
+
+
 def cylinder(
     radius: float = 1.0,
     height: float = 2.0,
@@ -244,19 +263,7 @@ def cylinder(
     """A closed cylinder around the Z axis, centred at the origin, with flat capped ends."""
     if segments < 3 or rows < 1 or cap_rings < 1:
         raise ValueError("a cylinder needs >= 3 segments, >= 1 row and >= 1 cap ring")
-    h = height / 2
-
-    def side(u, v):
-        phi = 2 * np.pi * u
-        return np.stack([radius * np.cos(phi), radius * np.sin(phi), -h + height * v])
-
-    return _weld(
-        [
-            _patch(side, segments, rows),
-            _disc(h, radius, segments, cap_rings, up=True),
-            _disc(-h, radius, segments, cap_rings, up=False),
-        ]
-    )
+    return _frustum(radius, radius, height, segments, rows, cap_rings)
 
 
 def cone(
@@ -269,14 +276,7 @@ def cone(
     """A closed cone around the Z axis: base disc at z = -height/2, apex at +height/2."""
     if segments < 3 or rows < 1 or cap_rings < 1:
         raise ValueError("a cone needs >= 3 segments, >= 1 row and >= 1 cap ring")
-    h = height / 2
-
-    def side(u, v):
-        phi = 2 * np.pi * u
-        r = radius * (1 - v)
-        return np.stack([r * np.cos(phi), r * np.sin(phi), -h + height * v])
-
-    return _weld([_patch(side, segments, rows), _disc(-h, radius, segments, cap_rings, up=False)])
+    return _frustum(radius, 0.0, height, segments, rows, cap_rings)
 
 
 def torus(

@@ -41,6 +41,28 @@ def extension(bpy, request):
     unload_extension(name)
 
 
+@pytest.fixture
+def user_dir(tmp_path, monkeypatch) -> Path:
+    """The extension's user folder (dependencies, install log), in a temporary place."""
+    folder = tmp_path / "user"
+    monkeypatch.setenv("CLIPMESH_USER_DIR", str(folder))
+    return folder
+
+
+@pytest.fixture
+def prefs(bpy, extension, user_dir):
+    """The extension enabled as Blender leaves it (registered, with an add-on entry): its
+    preferences."""
+    extension.register()
+    addon = bpy.context.preferences.addons.new()
+    addon.module = extension.__name__
+    try:
+        yield addon.preferences
+    finally:
+        bpy.context.preferences.addons.remove(addon)
+        extension.unregister()
+
+
 @pytest.fixture(scope="session")
 def worker_python() -> str:
     """The interpreter that has the engine's dependencies (torch, open_clip)."""

@@ -41,26 +41,6 @@ def installer(extension):
     return importlib.import_module(EXT_NAME + ".operators.install_dependencies")
 
 
-@pytest.fixture
-def user_dir(tmp_path, monkeypatch):
-    folder = tmp_path / "user"
-    monkeypatch.setenv("CLIPMESH_USER_DIR", str(folder))
-    return folder
-
-
-@pytest.fixture
-def prefs(bpy, extension, user_dir):
-    """The extension enabled (registered, with an add-on entry); its preferences."""
-    extension.register()
-    addon = bpy.context.preferences.addons.new()
-    addon.module = EXT_NAME
-    try:
-        yield addon.preferences
-    finally:
-        bpy.context.preferences.addons.remove(addon)
-        extension.unregister()
-
-
 @pytest.fixture(scope="module")
 def bare_python(tmp_path_factory) -> str:
     """A Python with nothing installed: a venv without pip (no network needed)."""

@@ -29,26 +29,6 @@ def env_module(extension):
     return importlib.import_module(EXT_NAME + ".clipmesh_addon.worker_env")
 
 
-@pytest.fixture
-def user_dir(tmp_path, monkeypatch):
-    folder = tmp_path / "user"
-    monkeypatch.setenv("CLIPMESH_USER_DIR", str(folder))
-    return folder
-
-
-@pytest.fixture
-def enabled(bpy, extension, prefs_module):
-    """The extension registered with an add-on entry, as enabling it in Blender leaves it."""
-    extension.register()
-    addon = bpy.context.preferences.addons.new()
-    addon.module = EXT_NAME
-    try:
-        yield prefs_module.get_preferences(bpy.context)
-    finally:
-        bpy.context.preferences.addons.remove(addon)
-        extension.unregister()
-
-
 @pytest.mark.blender
 def test_preferences_are_registered_under_the_root_package(prefs_module, env_module):
     assert prefs_module.CLIPMESH_AddonPreferences.bl_idname == EXT_NAME
@@ -110,8 +90,7 @@ class _Layout:
 
 
 @pytest.mark.blender
-def test_draw_shows_settings_buttons_and_the_last_results(bpy, enabled, prefs_module, user_dir):
-    prefs = enabled
+def test_draw_shows_settings_buttons_and_the_last_results(bpy, prefs, prefs_module, user_dir):
     prefs.check_state, prefs.check_summary = "ERROR", "The worker's Python lacks torch"
     prefs.install_state = "RUNNING"  # saved by a Blender that quit mid-install
     prefs.install_summary = "Step 2 of 2"
@@ -152,11 +131,11 @@ def test_worker_settings_defaults_without_preferences(bpy, extension, env_module
 
 
 @pytest.mark.blender
-def test_worker_settings_from_preferences(bpy, enabled, env_module, user_dir, tmp_path):
+def test_worker_settings_from_preferences(bpy, prefs, env_module, user_dir, tmp_path):
     other_python = tmp_path / "env" / "bin" / "python3"
-    enabled.worker_python = str(other_python)
-    enabled.cache_dir = str(tmp_path / "hf")
-    enabled.offline = True
+    prefs.worker_python = str(other_python)
+    prefs.cache_dir = str(tmp_path / "hf")
+    prefs.offline = True
     settings = env_module.worker_settings(bpy.context)
     assert settings.python == str(other_python)
     assert settings.cache_dir == str(tmp_path / "hf")
@@ -168,7 +147,7 @@ def test_worker_settings_from_preferences(bpy, enabled, env_module, user_dir, tm
     assert env_module.site_packages_dir(sys.executable) == user_dir / "site-packages"
     assert env_module.site_packages_dir(str(tmp_path / "python")) != site
     # Empty again: Blender's own Python and its folder.
-    enabled.worker_python = "  "
+    prefs.worker_python = "  "
     assert env_module.worker_settings(bpy.context).python == sys.executable
 
 
