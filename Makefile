@@ -28,7 +28,7 @@ BLENDER_SCRIPTS := import importlib.util, pathlib; \
   scripts = sorted(bpy.glob("*/scripts"))[-1]; \
   print(scripts / "addons_core/bl_pkg/cli/blender_ext.py", scripts / "modules/_bpy_internal/extensions/tags.py")
 
-.PHONY: setup test test-blender42 lint bench extension clean
+.PHONY: setup test test-blender42 lint bench extension demo clean
 
 setup: $(STAMP)
 
@@ -61,6 +61,16 @@ extension: | $(STAMP)
 	mkdir -p $(DIST)
 	set -- $$($(PY) -c '$(BLENDER_SCRIPTS)') && \
 	  $(PY) "$$1" build --source-dir . --output-dir $(DIST) --valid-tags "$$2"
+
+# A textured shape from a prompt with no network: the shipped offline model guides the headless
+# script (bpy module, worker from .venv); writes the .blend, the .glb and a preview image.
+DEMO_OUT := out/demo
+DEMO_PROMPT := a red cube
+demo: $(STAMP)
+	mkdir -p $(DEMO_OUT)
+	$(PY) scripts/generate.py --prompt "$(DEMO_PROMPT)" --clip offline-shapes --offline \
+	  --device cpu --iterations 300 --batch 4 --render-res 64 --texture-res 128 \
+	  --out $(DEMO_OUT)/demo.blend --glb $(DEMO_OUT)/demo.glb --preview $(DEMO_OUT)/demo.png
 
 lint: $(STAMP)
 	$(PY) -m ruff check .

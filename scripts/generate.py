@@ -106,11 +106,18 @@ def pick_objects(args: argparse.Namespace) -> list:
     return optimized + frozen
 
 
-def print_status(status) -> None:
-    if status.state == "running":
-        loss = "" if status.loss is None else f" loss {status.loss:.4f}"
-        eta = "" if status.eta_s is None else f" eta {status.eta_s:.0f} s"
-        print(f"iteration {status.iteration}/{status.iterations}{loss}{eta}", flush=True)
+def status_printer():
+    """A callback for ``Session.run_blocking`` that prints a line per new iteration."""
+    last = [None]
+
+    def print_status(status) -> None:
+        if status.state == "running" and status.iteration != last[0]:
+            last[0] = status.iteration
+            loss = "" if status.loss is None else f" loss {status.loss:.4f}"
+            eta = "" if status.eta_s is None else f" eta {status.eta_s:.0f} s"
+            print(f"iteration {status.iteration}/{status.iterations}{loss}{eta}", flush=True)
+
+    return print_status
 
 
 def export_glb(path: Path, objects: list) -> None:
@@ -160,7 +167,7 @@ def run(args: argparse.Namespace, extension) -> int:
     except session_module.SessionError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    status = session.run_blocking(print_status)
+    status = session.run_blocking(status_printer())
     print(status.message, file=sys.stderr if status.state == "failed" else sys.stdout)
     optimized = [o for o in objects if o.clipmesh.role == "OPTIMIZE"]
     args.out.parent.mkdir(parents=True, exist_ok=True)
