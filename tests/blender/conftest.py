@@ -15,6 +15,23 @@ from pathlib import Path
 import pytest
 from extension import load_extension, unload_extension
 
+_EXIT_STATUS: list[int] = []
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT_STATUS.append(int(exitstatus))
+
+
+def pytest_unconfigure(config):
+    # The bpy 4.2 module crashes while the interpreter shuts down once its glTF importer or
+    # exporter has run (a segfault after every test has passed and the report is out). End the
+    # process here, with pytest's own exit status, as scripts/generate.py does.
+    bpy = sys.modules.get("bpy")
+    if bpy is not None and bpy.app.version < (4, 3, 0) and _EXIT_STATUS:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT_STATUS[-1])
+
 TESTS = Path(__file__).resolve().parents[1]
 
 
