@@ -57,7 +57,7 @@ def test_headless_run_writes_the_blend_and_a_glb_blender_reads_back(
         "--preview", str(preview),
     )  # fmt: skip
     assert result.returncode == 0, result.stdout + result.stderr
-    assert "iteration 4/4" in result.stdout
+    assert "Finished after 4 iterations" in result.stdout
     assert out.is_file() and glb.is_file()
 
     image = bpy.data.images.load(str(preview))
