@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from meshes import chamfer, sample_surface
 
 from clipmesh.geometry import LimitSurface, uv_sphere
 from clipmesh.render.camera import Cameras, look_at, orbit_eye, perspective
@@ -37,21 +38,6 @@ def cameras_around(n, elevation, seed):
     return Cameras(view=look_at(eye, torch.zeros(3, dtype=torch.float64)),
                    proj=perspective(torch.full((n,), 45.0, dtype=torch.float64)), eye=eye,
                    fov_deg=torch.full((n,), 45.0, dtype=torch.float64))  # fmt: skip
-
-
-def chamfer(a, b):
-    d = torch.cdist(a, b)
-    return (d.min(1).values.mean() + d.min(0).values.mean()).item()
-
-
-def sample_surface(positions, faces, n=4000, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    tri = positions[faces]
-    area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=1)
-    pick = torch.multinomial(area, n, replacement=True, generator=g)
-    r1, r2 = torch.rand(n, 1, generator=g).double().sqrt(), torch.rand(n, 1, generator=g).double()
-    t = tri[pick]
-    return (1 - r1) * t[:, 0] + r1 * (1 - r2) * t[:, 1] + r1 * r2 * t[:, 2]
 
 
 @pytest.mark.slow

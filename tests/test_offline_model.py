@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MAX_BYTES = 10 * 1024 * 1024
 # Training seeds are 1 and 2 (pool renders, batches) and their evaluation seeds 1001-1004:
 # this one is new.
-MIN_ACCURACY = 0.87
+MIN_ACCURACY = 0.9  # issue 7
 FRESH_SEED = 777
 
 
@@ -58,8 +58,7 @@ def test_shipped_model_retrieves_captions_of_fresh_renders(trainer, name):
     guidance = ClipGuidance([ModelSpec(name, None)])
     assert guidance.input_sizes == [64]
     accuracy = trainer.retrieval_accuracy(guidance, seed=FRESH_SEED, views_per_caption=4)
-    # Issue 7 asks for 0.9; the shipped models reach 0.88-0.90 on fresh seeds (mean 0.89,
-    # docs/OFFLINE_MODEL.md), so this guards what they do reach until they are retrained.
+    # The shipped models reach 0.94-0.97 on fresh seeds (docs/OFFLINE_MODEL.md).
     assert accuracy >= MIN_ACCURACY, (
         f"{name}: caption retrieval accuracy {accuracy:.3f} < {MIN_ACCURACY}"
     )

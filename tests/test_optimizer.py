@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from meshes import chamfer
 from tiny_clip import make_tiny_guidance
 
 from clipmesh.geometry import grid, uv_sphere
@@ -176,11 +177,6 @@ def test_three_non_finite_steps_in_a_row_stop_with_the_last_good_state(guidance)
     assert partial.iterations == 2 and np.isfinite(partial.objects[0].vertices).all()
 
 
-def _chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    d = torch.cdist(torch.from_numpy(a), torch.from_numpy(b))
-    return float(d.min(1).values.mean() + d.min(0).values.mean())
-
-
 def _mesh(vertices, normals, mesh, albedo) -> RenderMesh:
     return RenderMesh(
         torch.tensor(vertices, dtype=torch.float32),
@@ -303,8 +299,8 @@ def test_optimization_moves_toward_its_objective():
         scene, config.replace(iterations=0), guidance=guidance, prior=lambda prompt: embedding
     ).objects
     loss_before, loss_after = fixed_view_loss(initial), fixed_view_loss(result.objects)
-    chamfer_before = _chamfer(template.vertices, target_vertices)
-    chamfer_after = _chamfer(result.objects[0].control_vertices, target_vertices)
+    chamfer_before = chamfer(template.vertices, target_vertices)
+    chamfer_after = chamfer(result.objects[0].control_vertices, target_vertices)
     print(
         f"fixed-view loss {loss_before:.4f} -> {loss_after:.4f}, "
         f"chamfer {chamfer_before:.4f} -> {chamfer_after:.4f}"

@@ -522,7 +522,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=ROOT / "clipmesh" / "guidance" / "models",
         help="parent folder of the model folder (default: the shipped models)",
     )
-    parser.add_argument("--steps", type=int, default=2400)
+    parser.add_argument("--steps", type=int, default=4000)
     parser.add_argument("--views-per-shape", type=int, default=400)
     parser.add_argument("--image-size", type=int, default=64)
     parser.add_argument("--tower", choices=sorted(VISION_TOWERS), default="resnet")

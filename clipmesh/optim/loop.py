@@ -58,7 +58,10 @@ class ObjectResult:
         normals: [N,3] their unit normals.
         faces, uvs, uv_faces: its topology and UVs.
         control_vertices: [n,3] the optimized control mesh.
-        albedo: [H,W,4] RGBA and normal_map: [H,W,3], in [0,1], unblurred.
+        albedo: [H,W,4] RGBA and normal_map: [H,W,3], in [0,1]: the maps as they were
+            rendered (``ObjectState.render_maps``: optimized maps blurred by the paper's
+            kernel), so what a user gets looks as the guidance saw it; the raw parameters
+            keep the random start's texel noise, which the blur hid from the guidance.
     """
 
     name: str
@@ -202,7 +205,7 @@ def generate(
     start_iteration = run.iteration
 
     def results() -> list[ObjectResult]:
-        return [_object_result(s) for s in states]
+        return [_object_result(s, config) for s in states]
 
     while run.iteration < config.iterations:
         it = run.iteration
@@ -389,9 +392,10 @@ def _load_prior(config: Config, guidance, device: torch.device):
     )
 
 
-def _object_result(state: ObjectState) -> ObjectResult:
+def _object_result(state: ObjectState, config: Config) -> ObjectResult:
     with torch.no_grad():
         points, normals = state.rendered_points(world=False)
+        albedo, normal_map = state.render_maps(config)
         return ObjectResult(
             name=state.obj.name,
             vertices=points.cpu().numpy().astype(np.float64),
@@ -400,8 +404,8 @@ def _object_result(state: ObjectState) -> ObjectResult:
             uvs=state.uvs.cpu().numpy().astype(np.float64),
             uv_faces=state.uv_faces.cpu().numpy(),
             control_vertices=state.control.detach().cpu().numpy().astype(np.float64),
-            albedo=state.albedo.detach().cpu().numpy().astype(np.float64),
-            normal_map=state.normal_map.detach().cpu().numpy().astype(np.float64),
+            albedo=albedo.detach().cpu().numpy().astype(np.float64),
+            normal_map=normal_map.detach().cpu().numpy().astype(np.float64),
         )
 
 

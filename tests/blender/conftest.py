@@ -32,6 +32,7 @@ def pytest_unconfigure(config):
         sys.stderr.flush()
         os._exit(_EXIT_STATUS[-1])
 
+
 TESTS = Path(__file__).resolve().parents[1]
 
 
