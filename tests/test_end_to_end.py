@@ -79,7 +79,7 @@ TURNS_DEG = np.arange(0.0, 90.0, 10.0)  # about the vertical axis; the shapes re
 @pytest.fixture(scope="module")
 def results():
     """prompt -> (scene, the generated object's result), one run per prompt."""
-    threads = torch.get_num_threads()
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(2)
     # Without it, two threads' float sums in another order change a run's shape in a few
     # dozen iterations (the optimization is chaotic): the verdict would vary from run to run.
@@ -92,7 +92,7 @@ def results():
             scene = Scene([sphere], prompt)
             out[prompt] = (scene, generate(scene, preset("draft", **CONFIG, seed=seed)).objects[0])
     finally:
-        torch.use_deterministic_algorithms(False)
+        torch.use_deterministic_algorithms(deterministic)
         torch.set_num_threads(threads)
     return out
 
