@@ -31,9 +31,9 @@ import numpy as np
 import pytest
 import torch
 from meshes import chamfer, sample_surface
+from offline_trainer import load_trainer
 
 from clipmesh.eval.score import held_out_views
-from clipmesh.geometry import primitives
 from clipmesh.guidance import ClipGuidance, ModelSpec
 from clipmesh.optim import generate, preset
 from clipmesh.optim.preview import render_result
@@ -41,8 +41,9 @@ from clipmesh.scene import Scene, template_sphere
 
 pytestmark = pytest.mark.slow
 
-SHAPES = ("cube", "sphere", "cylinder", "cone", "torus", "pyramid")
-COLOURS = ("red", "green", "blue", "yellow", "white", "black", "orange", "purple", "gray")
+#: The shipped models' vocabulary: shape -> primitive, colours, "a red cube" captions.
+VOCABULARY = load_trainer()
+CAPTIONS = [VOCABULARY.caption(shape, colour) for shape, colour in VOCABULARY.classes()]
 #: prompt -> its shape.
 PROMPTS = {
     "a red cube": "cube",
@@ -108,14 +109,13 @@ def _held_out_renders(scene, obj) -> torch.Tensor:
 
 def test_the_evaluating_model_ranks_the_prompt_first(results):
     judge = ClipGuidance([ModelSpec("offline-shapes-eval", None)], device="cpu")
-    captions = [f"a {colour} {shape}" for shape in SHAPES for colour in COLOURS]
     with torch.no_grad():
-        text = judge.encode_text(captions)[0]  # [C,D], unit length
+        text = judge.encode_text(CAPTIONS)[0]  # [C,D], unit length
     picked = {}
     for prompt, (scene, obj) in results.items():
         with torch.no_grad():
             images = judge.encode_images(_held_out_renders(scene, obj))[0]  # [A,D]
-        picked[prompt] = captions[int((images @ text.T).mean(0).argmax())]
+        picked[prompt] = CAPTIONS[int((images @ text.T).mean(0).argmax())]
     right = sum(picked[p] == p for p in PROMPTS)
     print(f"evaluating model: {right}/{len(PROMPTS)} right: {picked}")
     assert right > len(PROMPTS) / 2, picked
@@ -145,8 +145,8 @@ def _chamfer_to_primitives(points: torch.Tensor) -> dict[str, float]:
 def _references() -> dict[str, torch.Tensor]:
     """shape -> [SURFACE_POINTS,3] normalised points on its primitive."""
     out = {}
-    for shape in SHAPES:
-        mesh = getattr(primitives, {"sphere": "uv_sphere"}.get(shape, shape))()
+    for shape, make in VOCABULARY.SHAPES.items():
+        mesh = make()
         out[shape] = _normalised(sample_surface(mesh.vertices, mesh.faces, SURFACE_POINTS))
     return out
 
@@ -161,11 +161,11 @@ def test_shapes_are_closest_to_their_own_primitive(results):
     assert right > len(PROMPTS) / 2, closest
 
 
-@pytest.mark.parametrize("shape", SHAPES)
+@pytest.mark.parametrize("shape", sorted(VOCABULARY.SHAPES))
 def test_the_chamfer_judge_knows_each_primitive(shape):
     """The geometric judge itself: a noisy, stretched, turned copy of each primitive is still
     closest to its own."""
-    mesh = getattr(primitives, {"sphere": "uv_sphere"}.get(shape, shape))()
+    mesh = VOCABULARY.SHAPES[shape]()
     rng = np.random.default_rng(0)
     vertices = mesh.vertices * [1.05, 0.95, 1.05] + 0.02 * rng.standard_normal(mesh.vertices.shape)
     points = _turned(sample_surface(vertices, mesh.faces, SURFACE_POINTS, seed=1), 33.0)

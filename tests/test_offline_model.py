@@ -9,19 +9,16 @@ script is deterministic.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from offline_trainer import load_trainer
 
 from clipmesh.geometry import primitives, validate_mesh
 from clipmesh.guidance import ClipGuidance, ModelSpec
 from clipmesh.guidance.shipped import MODELS_DIR, SHIPPED_MODELS, shipped_model_dir
 
-ROOT = Path(__file__).resolve().parents[1]
 MAX_BYTES = 10 * 1024 * 1024
 # Training seeds are 1 and 2 (pool renders, batches) and their evaluation seeds 1001-1004:
 # this one is new.
@@ -29,19 +26,9 @@ MIN_ACCURACY = 0.9  # issue 7
 FRESH_SEED = 777
 
 
-def _trainer():
-    spec = importlib.util.spec_from_file_location(
-        "train_offline_model", ROOT / "tools" / "train_offline_model.py"
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["train_offline_model"] = module
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.fixture(scope="module")
 def trainer():
-    return _trainer()
+    return load_trainer()
 
 
 @pytest.fixture(autouse=True)

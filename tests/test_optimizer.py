@@ -14,6 +14,7 @@ from clipmesh.geometry import grid, uv_sphere
 from clipmesh.optim import Config
 from clipmesh.optim.loop import NumericalError, generate
 from clipmesh.optim.preview import render_result
+from clipmesh.optim.state import ObjectState
 from clipmesh.render import (
     Cameras,
     RenderMesh,
@@ -24,6 +25,7 @@ from clipmesh.render import (
     render,
     sample_cameras,
 )
+from clipmesh.render.augment import gaussian_blur
 from clipmesh.render.camera import orbit_eye
 from clipmesh.scene import TRAINABLE, Scene, SceneObject, template_sphere
 
@@ -90,6 +92,20 @@ def test_every_trainable_combination_runs_and_moves_only_its_parts(guidance, tra
         same = np.array_equal(getattr(before, field), getattr(after, field))
         assert same != (part in trainable), f"{field} {'moved' if same else 'frozen'} wrongly"
     assert 0.0 <= after.albedo.min() and after.albedo.max() <= 1.0
+
+
+def test_results_carry_the_maps_as_rendered(guidance):
+    """The result's maps are the blurred ones the guidance saw (the paper's kernel 5, sigma
+    3), not the raw parameters with their random start's texel noise."""
+    config = Config(**{**SMALL, "iterations": 0})
+    result = generate(Scene([small_sphere()], "a red cube"), config, guidance=guidance).objects[0]
+    # The same start, built as generate builds it from the run's seed.
+    state = ObjectState.build(small_sphere(), config, torch.device("cpu"), np.random.default_rng(0))
+    raw = state.albedo.detach().numpy()
+    blurred = gaussian_blur(state.albedo.detach(), 5, 3.0).numpy()
+    assert np.allclose(result.albedo, blurred, atol=1e-6)
+    assert not np.allclose(result.albedo, raw, atol=1e-2)
+    assert result.albedo[..., :3].std() < 0.5 * raw[..., :3].std()  # the noise is smoothed
 
 
 def test_two_objects_with_a_frozen_textured_plane(guidance):
