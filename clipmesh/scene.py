@@ -10,15 +10,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import MeshError, uv_sphere, validate_mesh
+from .geometry import MeshError, icosphere, uv_sphere, validate_mesh
 
 __all__ = ["TRAINABLE", "Scene", "SceneObject", "initial_albedo", "template_sphere"]
 
 #: What an object may optimize; an empty set means frozen (it only gives context).
 TRAINABLE = frozenset({"vertices", "texture", "normal_map"})
 
-#: The paper's initial texture: uniform random colour, alpha 0.85 (transparency can be learned,
-#: so the shape may cheat its genus).
+#: The paper's prose starts the texture's alpha at 0.85 (transparency can be learned, so the
+#: shape may cheat its genus); the reference code's ``init_c`` is parsed but never used, so its
+#: alpha starts uniform random like the colour (``Config.initial_alpha`` None).
 INITIAL_ALPHA = 0.85
 
 
@@ -99,21 +100,44 @@ class Scene:
         if all(o.frozen for o in self.objects):
             raise ValueError("every object is frozen: nothing to optimize")
 
-    def bounding_sphere(self) -> tuple[np.ndarray, float]:
-        """Centre [3] and radius of the world-space bounding box's sphere of all objects."""
-        points = np.vstack([o.world_vertices() for o in self.objects])
+    def bounding_sphere(self, include_frozen: bool = False) -> tuple[np.ndarray, float]:
+        """Centre [3] and radius of the sphere around the world-space bounding box of the
+        optimized objects (the cameras frame what is generated, as the reference's keep
+        unit-object distances whatever else its scene holds: a large frozen floor must not
+        shrink the object to a few pixels), or of all objects."""
+        chosen = [o for o in self.objects if include_frozen or not o.frozen]
+        points = np.vstack([o.world_vertices() for o in chosen])
         low, high = points.min(0), points.max(0)
         centre = (low + high) / 2
         return centre, float(np.linalg.norm(points - centre, axis=1).max())
 
 
-def template_sphere(name: str = "sphere", prompt: str | None = None) -> SceneObject:
-    """The paper's starting shape: a UV sphere of 610 vertices (about 600) with UVs."""
-    mesh = uv_sphere()
+def template_sphere(
+    name: str = "sphere", prompt: str | None = None, kind: str = "icosphere"
+) -> SceneObject:
+    """The starting shape, with UVs.
+
+    ``"icosphere"`` (the default) is the reference implementation's template
+    (``primitives/sphere.obj``): an icosphere of radius 1 with 642 vertices of valence 5 and 6,
+    three subdivisions of the icosahedron. ``"uv_sphere"`` is the 32 x 20 UV sphere of 610
+    vertices used before, whose two valence-32 poles the uniform Laplacian pulls on harder.
+
+    Raises:
+        ValueError: for another ``kind``.
+    """
+    kinds = {"icosphere": icosphere, "uv_sphere": uv_sphere}
+    if kind not in kinds:
+        raise ValueError(f"unknown template kind {kind!r}; choose one of {', '.join(kinds)}")
+    mesh = kinds[kind]()
     return SceneObject(name, mesh.vertices, mesh.faces, mesh.uvs, mesh.uv_faces, prompt=prompt)
 
 
-def initial_albedo(size: int, generator: np.random.Generator) -> np.ndarray:
-    """[size,size,4] uniform random colour with the paper's initial alpha."""
+def initial_albedo(
+    size: int, generator: np.random.Generator, alpha: float | None = INITIAL_ALPHA
+) -> np.ndarray:
+    """[size,size,4] uniform random colour; alpha constant, or uniform random too (None, the
+    reference code's start)."""
     rgb = generator.random((size, size, 3))
-    return np.concatenate([rgb, np.full((size, size, 1), INITIAL_ALPHA)], axis=-1)
+    if alpha is None:
+        return np.concatenate([rgb, generator.random((size, size, 1))], axis=-1)
+    return np.concatenate([rgb, np.full((size, size, 1), alpha)], axis=-1)

@@ -12,6 +12,7 @@ from bpy.props import (
     BoolProperty,
     EnumProperty,
     FloatProperty,
+    FloatVectorProperty,
     IntProperty,
     PointerProperty,
     StringProperty,
@@ -19,20 +20,34 @@ from bpy.props import (
 
 from ..clipmesh.optim.config import PRESETS, Config
 
-# The engine's presets (clipmesh/optim/config.py); choosing one fills in the schedule fields.
+# The engine's presets (clipmesh/optim/config.py); choosing one fills in the schedule fields,
+# the camera framing and the CLIP model.
 PRESET_ITEMS = [
     ("draft", "Draft", "A first look in minutes on a CPU"),
     ("standard", "Standard", "Most of the paper's quality in under half its time"),
     ("paper", "Paper", "The paper's reference run (a GPU)"),
+    (
+        "offline",
+        "Offline Model",
+        "For the shipped offline models (offline-shapes): no download, a small run on a CPU",
+    ),
 ]
 # The schedule fields the panel shows, as named in the engine's Config.
 SCHEDULE_FIELDS = ("iterations", "batch", "render_res", "texture_res")
+# The camera-framing fields the panel shows: setting name -> the engine Config's (min, max).
+FRAMING_FIELDS = {"camera_distance": "distance", "camera_fov": "fov_deg"}
+_DRAFT = {**Config().to_dict(), **PRESETS["draft"]}  # the settings' defaults
 
 
 def _apply_preset(settings, _context) -> None:
     values = {**Config().to_dict(), **PRESETS[settings.preset]}
     for name in SCHEDULE_FIELDS:
         setattr(settings, name, values[name])
+    for name, field in FRAMING_FIELDS.items():
+        setattr(settings, name, tuple(values[field]))
+    # The panel holds one model: the preset's first (the offline preset's is a shipped one).
+    model, tag = values["clip_models"][0]
+    settings.clip_model, settings.clip_tag = model, tag or ""
 
 
 DEVICE_ITEMS = [
@@ -48,12 +63,13 @@ ROLE_ITEMS = [
 
 
 class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
-    """The run: prompt, schedule, model, prior, device, preview."""
+    """The run: prompt, schedule, cameras, model, prior, device, preview."""
 
     prompt: StringProperty(name="Prompt", description="What to generate", default="")
     preset: EnumProperty(
         name="Preset",
-        description="Fills in the schedule below; also sets what the panel does not show",
+        description="Fills in the schedule, the cameras and the CLIP model; also sets what "
+        "the panel does not show",
         items=PRESET_ITEMS,
         default="draft",
         update=_apply_preset,
@@ -65,6 +81,26 @@ class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
     )
     texture_res: IntProperty(
         name="Texture Size", description="Side of the generated maps in pixels", default=256, min=8
+    )
+    camera_distance: FloatVectorProperty(
+        name="Camera Distance",
+        description="Range of the views' distances (min, max), in radii of the optimized "
+        "objects' bounding sphere",
+        size=2,
+        default=tuple(_DRAFT["distance"]),
+        min=0.01,
+        soft_min=1.0,
+        soft_max=20.0,
+    )
+    camera_fov: FloatVectorProperty(
+        name="Field of View",
+        description="Range of the views' vertical fields of view (min, max), in degrees",
+        size=2,
+        default=tuple(_DRAFT["fov_deg"]),
+        min=1.0,
+        max=179.0,
+        soft_min=10.0,
+        soft_max=120.0,
     )
     clip_model: StringProperty(
         name="CLIP Model",

@@ -51,8 +51,9 @@ class SessionError(RuntimeError):
 def config_overrides(settings) -> tuple[str, dict]:
     """(preset, overrides) of the scene's ``clipmesh`` settings, as the start message has them.
 
-    The panel's schedule fields are always sent (choosing a preset fills them in); the preset
-    supplies everything the panel does not show.
+    The panel's schedule and camera fields are always sent (choosing a preset fills them in);
+    the preset supplies everything the panel does not show. A camera range is sent as
+    (min, max) whichever order its two fields hold.
     """
     tag = settings.clip_tag.strip() or None
     overrides = {
@@ -60,6 +61,8 @@ def config_overrides(settings) -> tuple[str, dict]:
         "batch": settings.batch,
         "render_res": settings.render_res,
         "texture_res": settings.texture_res,
+        "distance": sorted(float(v) for v in settings.camera_distance),
+        "fov_deg": sorted(float(v) for v in settings.camera_fov),
         "clip_models": [[settings.clip_model.strip(), tag]],
         "seed": settings.seed,
         "device": settings.device,

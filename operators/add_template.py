@@ -1,4 +1,4 @@
-"""Add the paper's template: a UV sphere of 610 vertices with a UV map, at the 3D cursor."""
+"""Add the reference's template: an icosphere of 642 vertices with a UV map, at the 3D cursor."""
 
 from __future__ import annotations
 
@@ -12,9 +12,9 @@ def _template_mesh(name: str) -> bpy.types.Mesh:
     # Imported here, not at module level: clipmesh.geometry pulls in scipy (Loop subdivision),
     # which a bare Blender Python may lack; registering the extension must not depend on it.
     # It never imports torch (LimitSurface is loaded lazily and not used here).
-    from ..clipmesh.geometry import uv_sphere
+    from ..clipmesh.geometry import icosphere
 
-    sphere = uv_sphere()
+    sphere = icosphere()
     mesh = bpy.data.meshes.new(name)
     mesh.from_pydata(sphere.vertices.tolist(), [], sphere.faces.tolist())
     # from_pydata lays the loops out face after face, corner after corner, so loop 3f + k is
@@ -29,7 +29,7 @@ def _template_mesh(name: str) -> bpy.types.Mesh:
 
 
 class CLIPMESH_OT_add_template(bpy.types.Operator):
-    """Add the CLIP-Mesh starting shape: a UV sphere of about 600 vertices with a UV map"""
+    """Add the CLIP-Mesh starting shape: an icosphere of 642 vertices with a UV map"""
 
     bl_idname = "clipmesh.add_template"
     bl_label = "Add Template Sphere"

@@ -2,7 +2,7 @@
 
     blender --background scene.blend --python scripts/generate.py -- \\
         --prompt "a wooden chair" --objects Chair --frozen Floor --out result.blend \\
-        [--glb result.glb] [--preview result.png]
+        [--preset draft] [--distance 5 12] [--fov 30 90] [--glb result.glb] [--preview result.png]
 
 or the same with plain Python and the bpy module (``--scene`` opens the .blend)::
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import os
 import sys
 from pathlib import Path
@@ -30,7 +31,15 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "clipmesh_headless"
 
 
-def parse_args(argv: list[str]) -> argparse.Namespace:
+#: The camera-range options: option -> (exclusive upper bound or None, help).
+RANGE_OPTIONS = {
+    "distance": (None, "camera distance range, in radii of the optimized objects' bounding sphere"),
+    "fov": (180.0, "vertical field of view range of the cameras, in degrees"),
+}
+
+
+def parse_args(argv: list[str], presets) -> argparse.Namespace:
+    """The script's arguments; ``presets`` are the engine's (``--preset`` takes their names)."""
     parser = argparse.ArgumentParser(
         prog="generate.py", description="Generate textured meshes from a prompt, headless."
     )
@@ -41,9 +50,17 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, required=True, help="the .blend to write")
     parser.add_argument("--glb", type=Path, help="also export the optimized objects as .glb")
     parser.add_argument("--preview", type=Path, help="also render a preview .png (Cycles)")
-    parser.add_argument("--preset", choices=("draft", "standard", "paper"), default="draft")
+    parser.add_argument("--preset", choices=sorted(presets), default="draft")
     for name in ("iterations", "batch", "render_res", "texture_res", "seed", "preview_every"):
         parser.add_argument("--" + name.replace("_", "-"), dest=name, type=int)
+    for name, (_, text) in RANGE_OPTIONS.items():
+        parser.add_argument(
+            "--" + name,
+            nargs=2,
+            type=float,
+            metavar=("MIN", "MAX"),
+            help=text + " (default: the preset's)",
+        )
     parser.add_argument("--clip", help="CLIP model as NAME[:TAG], e.g. ViT-B-32:openai")
     parser.add_argument("--device", choices=("auto", "cuda", "mps", "cpu"))
     parser.add_argument("--prior", type=Path, help="a diffusion prior checkpoint")
@@ -51,21 +68,66 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--offline", action="store_true", help="never download weights")
     parser.add_argument("--cache-dir", help="where model weights are cached")
     # Blender passes the script's own arguments after "--"; plain Python passes them directly.
-    return parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])
+    args = parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])
+    for name, (upper, _) in RANGE_OPTIONS.items():  # the engine's command line checks the same
+        values = getattr(args, name)
+        if values is None:
+            continue
+        low, high = values
+        if not all(math.isfinite(v) and v > 0 for v in values):
+            parser.error(
+                f"argument --{name}: MIN and MAX must be positive numbers, got {low:g} {high:g}"
+            )
+        if low > high:
+            parser.error(f"argument --{name}: MIN must not exceed MAX, got {low:g} {high:g}")
+        if upper is not None and high >= upper:
+            parser.error(f"argument --{name}: MAX must be below {upper:g}, got {high:g}")
+    return args
 
 
-def load_extension():
-    """(the extension, whether this script registered it): the enabled CLIP-Mesh extension,
-    or this folder's copy, loaded and registered."""
-    for name in list(sys.modules):
-        if name.endswith(".clipmesh_addon.session") and hasattr(bpy.types.Scene, "clipmesh"):
-            return sys.modules[name.removesuffix(".clipmesh_addon.session")], False
+def _enabled_extension():
+    """The CLIP-Mesh extension registered in this Blender (the enabled one), or None: the copy
+    whose settings class is registered, among any copies imported."""
+    suffix = ".clipmesh_addon.properties"
+    for name, module in list(sys.modules.items()):
+        settings = getattr(module, "CLIPMESH_PG_settings", None) if name.endswith(suffix) else None
+        if settings is not None and settings.is_registered:
+            return sys.modules[name.removesuffix(suffix)]
+    return None
+
+
+def import_extension():
+    """This folder's copy of the extension, imported once and not registered (its Blender side
+    and the engine's pure-Python config: no torch)."""
+    if PACKAGE in sys.modules:
+        return sys.modules[PACKAGE]
     spec = importlib.util.spec_from_file_location(
         PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
     )
     module = importlib.util.module_from_spec(spec)
     sys.modules[PACKAGE] = module
-    spec.loader.exec_module(module)
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[PACKAGE]
+        raise
+    return module
+
+
+def engine_presets() -> dict:
+    """The engine's presets (``clipmesh.optim.config.PRESETS``) of the extension the run will
+    use: the enabled one, else this folder's copy."""
+    extension = _enabled_extension() or import_extension()
+    return extension.clipmesh.optim.config.PRESETS
+
+
+def load_extension():
+    """(the extension, whether this script registered it): the enabled CLIP-Mesh extension,
+    or this folder's copy, registered."""
+    enabled = _enabled_extension()
+    if enabled is not None:
+        return enabled, False
+    module = import_extension()
     module.register()
     return module, True
 
@@ -73,10 +135,14 @@ def load_extension():
 def configure(settings, args: argparse.Namespace, config) -> None:
     """Copy the arguments onto the scene's settings (what the panel would show)."""
     settings.prompt = args.prompt
-    settings.preset = args.preset  # fills in the schedule fields
+    settings.preset = args.preset  # fills in the schedule, cameras and model
     for name in ("iterations", "batch", "render_res", "texture_res", "seed", "preview_every"):
         if getattr(args, name) is not None:
             setattr(settings, name, getattr(args, name))
+    if args.distance is not None:
+        settings.camera_distance = args.distance
+    if args.fov is not None:
+        settings.camera_fov = args.fov
     if args.clip:
         name, tag = config.parse_clip_spec(args.clip)
         settings.clip_model, settings.clip_tag = name, tag or ""
@@ -129,7 +195,7 @@ def export_glb(path: Path, objects: list) -> None:
 
 
 def main(argv: list[str]) -> int:
-    args = parse_args(argv)
+    args = parse_args(argv, engine_presets())
     if args.scene is not None:
         bpy.ops.wm.open_mainfile(filepath=str(args.scene))
     elif not bpy.data.filepath:

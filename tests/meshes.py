@@ -3,7 +3,20 @@
 from __future__ import annotations
 
 import numpy as np
-import torch
+
+# The geometric judge's surface sampling and chamfer distance are the library's (one
+# implementation for the tests, the end-to-end judges and the quality benchmark).
+from clipmesh.eval.judges import chamfer, sample_surface
+
+__all__ = [
+    "bbox_diagonal",
+    "bipyramid",
+    "boundary_fan",
+    "chamfer",
+    "height",
+    "perturbed",
+    "sample_surface",
+]
 
 
 def height(xy: np.ndarray) -> np.ndarray:
@@ -48,23 +61,3 @@ def perturbed(vertices: np.ndarray, scale: float, seed: int = 0) -> np.ndarray:
 
 def bbox_diagonal(vertices: np.ndarray) -> float:
     return float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
-
-
-def sample_surface(positions, faces, n: int = 4000, seed: int = 0) -> torch.Tensor:
-    """[n,3] float64 points uniformly distributed (by area) on a triangle mesh's surface."""
-    positions = torch.as_tensor(positions, dtype=torch.float64)
-    faces = torch.as_tensor(faces, dtype=torch.int64)
-    g = torch.Generator().manual_seed(seed)
-    tri = positions[faces]
-    area = torch.linalg.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).norm(dim=1)
-    pick = torch.multinomial(area, n, replacement=True, generator=g)
-    r1, r2 = torch.rand(n, 1, generator=g).double().sqrt(), torch.rand(n, 1, generator=g).double()
-    t = tri[pick]
-    return (1 - r1) * t[:, 0] + r1 * (1 - r2) * t[:, 1] + r1 * r2 * t[:, 2]
-
-
-def chamfer(a, b) -> float:
-    """Symmetric chamfer distance between point sets [N,3] and [M,3] (not squared): the mean
-    nearest-neighbour distance from a to b plus that from b to a."""
-    d = torch.cdist(torch.as_tensor(a), torch.as_tensor(b))
-    return float(d.min(1).values.mean() + d.min(0).values.mean())

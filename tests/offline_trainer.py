@@ -1,5 +1,6 @@
-"""tools/train_offline_model.py as a module: the shipped models' vocabulary (SHAPES, COLOURS,
-caption) and training functions, for the tests that check those models."""
+"""tools/train_offline_model.py as a module: the shipped models' training and evaluation
+functions, for the tests that check those models (their vocabulary is the library's,
+clipmesh.guidance.offline_vocabulary)."""
 
 from __future__ import annotations
 

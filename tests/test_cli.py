@@ -142,7 +142,7 @@ def test_generate_writes_a_textured_result_and_resumes(tmp_path):
     config = json.loads((out / "config.json").read_text())
     assert config["prompt"] == "a red cube" and config["iterations"] == 4
     first = (out / "sphere.obj").read_text()
-    assert first.count("\nv ") == 610 and "mtllib sphere.mtl" in first
+    assert first.count("\nv ") == 642 and "mtllib sphere.mtl" in first
     # Resuming a finished run changes nothing.
     assert main(["generate", "--resume", str(out)]) == 0
     assert (out / "sphere.obj").read_text() == first
@@ -188,3 +188,45 @@ def test_clip_specs_keep_hub_names_whole():
     assert parse_clip_spec("ViT-B-32:/w/model.safetensors") == ("ViT-B-32", "/w/model.safetensors")
     hub = "hf-hub:laion/CLIP-ViT-B-32-laion2B-s34B-b79K"
     assert parse_clip_spec(hub) == (hub, None)
+
+
+def _generate_args(*options: str):
+    import argparse
+
+    from clipmesh.cli import generate
+
+    parser = argparse.ArgumentParser(prog="clipmesh")
+    generate.add_parser(parser.add_subparsers())
+    return generate.config_from_args(parser.parse_args(["generate", *options]))
+
+
+def test_generate_options_set_the_camera_framing():
+    from clipmesh.optim.config import PRESETS
+
+    offline = _generate_args("--preset", "offline")
+    assert offline.distance == PRESETS["offline"]["distance"]
+    assert offline.fov_deg == PRESETS["offline"]["fov_deg"]
+    config = _generate_args("--preset", "offline", "--distance", "2.5", "4", "--fov", "20", "45")
+    assert config.distance == (2.5, 4.0) and config.fov_deg == (20.0, 45.0)
+    assert config.iterations == PRESETS["offline"]["iterations"]  # the rest is the preset's
+    assert _generate_args("--fov", "50", "50").fov_deg == (50.0, 50.0)  # one value: MIN = MAX
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (("--distance", "6", "3"), "argument --distance: MIN must not exceed MAX, got 6 3"),
+        (("--distance", "0", "3"), "argument --distance: MIN and MAX must be positive"),
+        (("--distance", "-1", "3"), "argument --distance: MIN and MAX must be positive"),
+        (("--fov", "30", "180"), "argument --fov: MAX must be below 180, got 180"),
+        (("--fov", "nan", "60"), "argument --fov: MIN and MAX must be positive"),
+        (("--fov", "30"), "argument --fov: expected 2 arguments"),
+    ],
+)
+def test_a_bad_camera_range_is_a_usage_error(capsys, options, message):
+    from clipmesh.__main__ import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["generate", "--prompt", "a cube", "--out", "unused", *options])
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 from meshes import chamfer
+from small_runs import SMALL, small_sphere
 from tiny_clip import make_tiny_guidance
 
 from clipmesh.geometry import grid, uv_sphere
@@ -29,26 +30,10 @@ from clipmesh.render.augment import gaussian_blur
 from clipmesh.render.camera import orbit_eye
 from clipmesh.scene import TRAINABLE, Scene, SceneObject, template_sphere
 
-SMALL = dict(
-    iterations=4,
-    batch=2,
-    render_res=32,
-    texture_res=16,
-    progress_every=2,
-    checkpoint_every=2,
-    device="cpu",
-    laplacian_start=1.0,
-)
-
 
 @pytest.fixture(scope="module")
 def guidance():
     return make_tiny_guidance(seed=0)
-
-
-def small_sphere(**kwargs) -> SceneObject:
-    mesh = uv_sphere(12, 8)
-    return SceneObject("sphere", mesh.vertices, mesh.faces, mesh.uvs, mesh.uv_faces, **kwargs)
 
 
 def textured_plane() -> SceneObject:
@@ -114,8 +99,10 @@ def test_two_objects_with_a_frozen_textured_plane(guidance):
         Scene([small_sphere(), plane], "a ball on a table"), Config(**SMALL), guidance=guidance
     )
     sphere_out, plane_out = result.objects
-    assert np.array_equal(plane_out.control_vertices, plane.vertices.astype(np.float32))
-    assert np.array_equal(plane_out.albedo, plane.albedo.astype(np.float32))
+    # The frozen plane comes back as the user gave it, bit for bit.
+    assert np.array_equal(plane_out.control_vertices, plane.vertices)
+    assert np.array_equal(plane_out.vertices, plane.vertices)
+    assert np.array_equal(plane_out.albedo, plane.albedo)
     assert not np.array_equal(
         sphere_out.control_vertices, small_sphere().vertices.astype(np.float32)
     )
@@ -299,7 +286,7 @@ def test_optimization_moves_toward_its_objective():
         checkpoint_every=0,
         distance=close["distance"],
         fov_deg=close["fov"],
-        max_offset=0.1,
+        reposition_limit=0.04,  # about 0.1 of the image at these distances
         backgrounds=False,
         untextured_until=0.0,
         seed=2,

@@ -336,8 +336,24 @@ def test_perturb_normals_matches_numpy_on_image_shapes_and_broadcasts():
     out = perturb_normals(t64(normal), t64(tangent), t64(sign), t64(rgb)).numpy()
     n, t = gram_schmidt(normal, tangent)
     m = 2 * rgb - 1
+    m[..., 2:] = np.maximum(m[..., 2:], 0.0)  # the reference's shading clamps z at 0
     expected = unit(m[..., :1] * t + m[..., 1:2] * sign * np.cross(n, t) + m[..., 2:] * n)
     np.testing.assert_allclose(out, expected, atol=1e-12)
+
+
+def test_normals_pointing_into_the_surface_are_clamped_to_the_tangent_plane():
+    """nvdiffmodeling's ``_perturb_normal`` clamps the tangent-space z at 0: a map value
+    below 0.5 in z shades as z = 0 and passes no gradient to z."""
+    normal, tangent, sign = random_frames(50, 11)
+    rng = np.random.default_rng(12)
+    xy = rng.uniform(0.0, 1.0, (50, 2))
+    inward = t64(np.concatenate([xy, rng.uniform(0.0, 0.45, (50, 1))], axis=1)).requires_grad_()
+    in_plane = t64(np.concatenate([xy, np.full((50, 1), 0.5)], axis=1))
+    args = (t64(normal), t64(tangent), t64(sign))
+    out = perturb_normals(*args, inward)
+    np.testing.assert_allclose(out.detach().numpy(), perturb_normals(*args, in_plane).numpy())
+    out.sum().backward()
+    assert torch.all(inward.grad[:, 2] == 0) and torch.any(inward.grad[:, :2] != 0)
 
 
 def test_perturb_normals_gradients_match_finite_differences():

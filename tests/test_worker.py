@@ -168,7 +168,7 @@ def full_run(tiny_model, tmp_path_factory):
 def reference(tiny_model):
     """Snapshots at each progress call and the result of the same run in this process, the
     sphere given in object space (the template itself) with the transform."""
-    sphere = template_sphere("Sphere.001")
+    sphere = template_sphere("Sphere.001", kind="uv_sphere")  # sphere_spec()'s mesh
     sphere.transform = MATRIX
     ground = scene_from_request(request(tiny_model)).objects[1]
     config = preset("draft", **TINY, clip_models=[[tiny_model, None]], progress_every=2)

@@ -3,7 +3,9 @@
 A small open_clip CLIP (custom config: a small ViT image tower, a small text tower with
 open_clip's own 49408-token vocabulary) learns captions such as "a red cube" from renders made
 by the project's own differentiable renderer (clipmesh.render): six closed primitives in nine
-colours, from the optimizer's random views, lights, image offsets and backgrounds.
+colours, from the optimizer's random views, lights, image offsets and backgrounds. The
+vocabulary (SHAPES, COLOURS, TEMPLATES, classes, caption) is the library's
+(clipmesh.guidance.offline_vocabulary), which the end-to-end judges share.
 
 How the data is made, and why:
 
@@ -55,7 +57,13 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
 from clipmesh.geometry import TriangleMesh  # noqa: E402
-from clipmesh.geometry import primitives as prim  # noqa: E402
+from clipmesh.guidance.offline_vocabulary import (  # noqa: E402
+    COLOURS,
+    SHAPES,
+    TEMPLATES,
+    caption,
+    classes,
+)
 from clipmesh.render.augment import random_backgrounds  # noqa: E402
 from clipmesh.render.camera import (  # noqa: E402
     Cameras,
@@ -68,35 +76,6 @@ from clipmesh.render.renderer import UNTEXTURED_GREY, RenderMesh, render  # noqa
 
 _logger = logging.getLogger("train_offline_model")
 
-#: Shape word -> closed primitive (clipmesh.geometry.primitives).
-SHAPES = {
-    "cube": prim.cube,
-    "sphere": prim.uv_sphere,
-    "cylinder": prim.cylinder,
-    "cone": prim.cone,
-    "torus": prim.torus,
-    "pyramid": prim.pyramid,
-}
-#: Colour word -> linear RGB albedo. "gray" is the optimizer's untextured grey.
-COLOURS = {
-    "red": (0.85, 0.08, 0.08),
-    "green": (0.1, 0.65, 0.15),
-    "blue": (0.1, 0.2, 0.85),
-    "yellow": (0.9, 0.82, 0.1),
-    "white": (0.95, 0.95, 0.95),
-    "black": (0.04, 0.04, 0.04),
-    "orange": (0.95, 0.45, 0.05),
-    "purple": (0.5, 0.1, 0.65),
-    "gray": (UNTEXTURED_GREY,) * 3,
-}
-#: Caption templates; the first is the evaluation caption.
-TEMPLATES = (
-    "a {colour} {shape}",
-    "a photo of a {colour} {shape}",
-    "a 3d render of a {colour} {shape}",
-    "a rendering of a {colour} {shape}",
-    "a {shape} that is {colour}",
-)
 # Optimizer's view ranges (clipmesh/optim/config.py Config defaults).
 FOV_DEG = (30.0, 90.0)
 DISTANCE = (5.0, 12.0)
@@ -143,16 +122,6 @@ def model_config(image_size: int = 64, tower: str = "resnet") -> dict:
             "resize_mode": "shortest",
         },
     }
-
-
-def classes(colours: Sequence[str] = tuple(COLOURS)) -> list[tuple[str, str]]:
-    """(shape, colour) pairs, shape-major."""
-    return [(s, c) for s in SHAPES for c in colours]
-
-
-def caption(shape: str, colour: str, template: int = 0) -> str:
-    """A caption such as "a red cube"."""
-    return TEMPLATES[template].format(colour=colour, shape=shape)
 
 
 def normalized_mesh(mesh: TriangleMesh, scale: Sequence[float] = (1.0, 1.0, 1.0)) -> RenderMesh:

@@ -33,6 +33,11 @@ def main(argv: list[str] | None = None) -> int:
     iteration.add_argument("--iterations", type=int, default=6)
     iteration.add_argument("--clip", default="ViT-B-32", help="open_clip model (random weights)")
     iteration.add_argument("--device", default="auto")
+    iteration.add_argument(
+        "--nondeterministic",
+        action="store_true",
+        help="without torch's deterministic algorithms (Config.deterministic=False)",
+    )
     prior = sub.add_parser("prior", help="diffusion-prior sampling: full against DDIM")
     prior.add_argument("--json", action="store_true", help="print one JSON object")
     prior.add_argument("--ddim-steps", type=int, default=50)
@@ -42,7 +47,41 @@ def main(argv: list[str] | None = None) -> int:
     apply.add_argument("--vertices", type=int, default=40000)
     apply.add_argument("--map-res", type=int, default=1024, help="albedo and normal map size")
     apply.add_argument("--repeats", type=int, default=20)
+    quality = sub.add_parser(
+        "quality", help="end-to-end generation judged on 12 shape-and-colour prompts (slow)"
+    )
+    quality.add_argument("--json", action="store_true", help="print one JSON object")
+    quality.add_argument("--prompts", type=int, help="run only the first N prompts (of 12)")
+    quality.add_argument(
+        "--iterations", type=int, help="override the 600 iterations a run (a smoke test)"
+    )
     args = parser.parse_args(argv)
+
+    if args.name == "quality":
+        import logging
+
+        from . import quality as bench_quality
+
+        # Its progress lines on stderr; other loggers' (open_clip's model loading) only warnings.
+        logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(message)s")
+        bench_quality.log.setLevel(logging.INFO)
+        result = bench_quality.run(args.prompts, args.iterations)
+        if args.json:
+            json.dump(result, sys.stdout)
+            sys.stdout.write("\n")
+        else:
+            for row in result["prompts"]:
+                sys.stdout.write(
+                    f"{row['prompt']:>20}: judge {row['picked_caption']!r} "
+                    f"(prompt ranked {row['prompt_caption_rank']}), "
+                    f"closest {row['closest_shape']}\n"
+                )
+            n = result["n"]
+            sys.stdout.write(
+                f"caption {result['caption_right']}/{n}, shape {result['shape_right']}/{n}, "
+                f"colour {result['colour_right']}/{n} in {result['seconds']:.0f} s\n"
+            )
+        return 0
 
     if args.name == "blender-apply":
         from . import blender_apply
@@ -65,7 +104,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.name == "iteration":
         from . import iteration as bench_iteration
 
-        result = bench_iteration.run(args.preset, args.iterations, args.clip, args.device)
+        result = bench_iteration.run(
+            args.preset,
+            args.iterations,
+            args.clip,
+            args.device,
+            deterministic=not args.nondeterministic,
+        )
         json.dump(result, sys.stdout)
         sys.stdout.write("\n")
         return 0

@@ -25,12 +25,18 @@ def run(
     model: str = "ViT-B-32",
     device: str = "auto",
     repeats: int = 3,
+    deterministic: bool = True,
 ) -> dict:
     """Time ``iterations`` iterations of the preset (the first is warm-up); returns JSON."""
     dev = pick_device(device)
     guidance = ClipGuidance([ModelSpec(model, None)], device=dev)
     config = preset(
-        preset_name, iterations=iterations, progress_every=1, checkpoint_every=0, device=str(dev)
+        preset_name,
+        iterations=iterations,
+        progress_every=1,
+        checkpoint_every=0,
+        device=str(dev),
+        deterministic=deterministic,
     )
     stamps: list[float] = []
     generate(
@@ -56,6 +62,7 @@ def run(
         "preset": preset_name,
         "device": str(dev),
         "threads": torch.get_num_threads(),
+        "deterministic": deterministic,
         "batch": config.batch,
         "render_res": config.render_res,
         "clip": model,

@@ -126,16 +126,6 @@ def find_shapes(root: str | Path) -> list[FinishedShape]:
     return shapes
 
 
-def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """[V,3] area-weighted unit vertex normals (OBJ normals are not read back by read_obj)."""
-    a, b, c = (vertices[faces[:, k]] for k in range(3))
-    face_normals = np.cross(b - a, c - a)
-    normals = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(normals, faces[:, k], face_normals)
-    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
-
-
 def _read_image(path: Path, channels: int) -> np.ndarray:
     from PIL import Image
 
@@ -146,7 +136,7 @@ def _read_image(path: Path, channels: int) -> np.ndarray:
 
 def load_shape(shape: FinishedShape):
     """(Scene, [ObjectResult]) of a finished shape, read back from its OBJ and PNG files."""
-    from ..geometry import triangulate_loops
+    from ..geometry import triangulate_loops, vertex_normals
     from ..io import read_obj
     from ..optim.loop import ObjectResult
     from ..scene import Scene, SceneObject
@@ -170,7 +160,7 @@ def load_shape(shape: FinishedShape):
             ObjectResult(
                 name,
                 mesh.vertices,
-                _vertex_normals(mesh.vertices, tris.faces),
+                vertex_normals(mesh.vertices, tris.faces),
                 tris.faces,
                 mesh.uvs,
                 uv_faces,

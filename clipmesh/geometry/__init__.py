@@ -7,8 +7,8 @@ numpy but not necessarily scipy or torch) may use them; the Loop operators (scip
 
 import importlib
 
-from .mesh import Triangulation, triangulate, triangulate_loops, validate_mesh
-from .primitives import TriangleMesh, grid, icosahedron, uv_sphere
+from .mesh import Triangulation, triangulate, triangulate_loops, validate_mesh, vertex_normals
+from .primitives import TriangleMesh, grid, icosahedron, icosphere, uv_sphere
 from .topology import MeshError, Topology
 
 __all__ = [
@@ -19,6 +19,7 @@ __all__ = [
     "Triangulation",
     "grid",
     "icosahedron",
+    "icosphere",
     "limit_matrix",
     "loop_subdivide",
     "midpoint_matrix",
@@ -28,6 +29,7 @@ __all__ = [
     "triangulate_loops",
     "uv_sphere",
     "validate_mesh",
+    "vertex_normals",
 ]
 
 

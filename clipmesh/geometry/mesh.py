@@ -9,7 +9,7 @@ import numpy as np
 
 from .topology import MeshError, Topology
 
-__all__ = ["Triangulation", "triangulate", "triangulate_loops", "validate_mesh"]
+__all__ = ["Triangulation", "triangulate", "triangulate_loops", "validate_mesh", "vertex_normals"]
 
 
 @dataclass(frozen=True)
@@ -117,3 +117,14 @@ def validate_mesh(vertices: np.ndarray, faces: np.ndarray) -> Topology:
             "fix or delete it before generating"
         )
     return Topology.from_faces(faces, len(vertices))
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """[V,3] area-weighted unit vertex normals of a triangle mesh ([V,3] positions, [F,3]
+    counter-clockwise faces); a vertex on no face gets zero."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    face_normals = np.cross(b - a, c - a)
+    normals = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(normals, faces[:, k], face_normals)
+    return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)

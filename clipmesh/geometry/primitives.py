@@ -1,4 +1,4 @@
-"""Procedural meshes: the paper's UV-sphere template and small test shapes."""
+"""Procedural meshes: the icosphere template, a UV sphere and small test shapes."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ __all__ = [
     "cylinder",
     "grid",
     "icosahedron",
+    "icosphere",
     "pyramid",
     "torus",
     "uv_sphere",
@@ -125,6 +126,76 @@ def icosahedron(radius: float = 1.0) -> TriangleMesh:
         dtype=np.int64,
     )  # fmt: skip
     return TriangleMesh(radius * vertices / np.linalg.norm(vertices[0]), faces)
+
+
+def icosphere(subdivisions: int = 3, radius: float = 1.0) -> TriangleMesh:
+    """An icosphere: the icosahedron with each triangle split in four ``subdivisions`` times,
+    every new vertex pushed onto the sphere of ``radius`` (12 vertices of valence 5, all others
+    of valence 6: no high-valence poles).
+
+    The default 3 gives 642 vertices and 1280 faces, like the reference implementation's
+    template (``primitives/sphere.obj``: Blender's Ico Sphere of radius 1 at Subdivisions 4,
+    Blender counting the icosahedron as 1). Here :func:`icosahedron` is turned a quarter turn
+    about Z, so that two of its edges cross the Z axis: their midpoints, valence 6, are the
+    poles (Blender puts a valence-5 vertex there), and the edges from them run along the +X
+    meridian, which keeps the seam short.
+
+    UVs are the equirectangular map (u: longitude from +X, counter-clockwise seen from +Z; v:
+    latitude, 1 at the north pole), oriented like :func:`uv_sphere`'s. The seam follows mesh
+    edges at +X: a triangle whose longitudes straddle it gets UV points of its own for its
+    corners east of it, one turn further, so no UV triangle wraps around. No meridian is made of
+    edges all the way, so u is then scaled by about 2 % to fit [0, 1]. Each triangle at a pole
+    has its own UV point there, at the triangle's mean u, so no UV triangle collapses.
+    """
+    if subdivisions < 0:
+        raise ValueError("an icosphere needs subdivisions >= 0")
+    base = icosahedron()
+    # (x, y, z) -> (y, -x, z) exactly: icosahedron()'s x -> -x mirror pairs become y -> -y ones,
+    # so the points of the seam's half plane get y == 0 (longitude 0) exactly.
+    vertices = base.vertices[:, [1, 0, 2]] * np.array([1.0, -1.0, 1.0])
+    faces = base.faces
+    for _ in range(subdivisions):
+        # One new vertex per edge: edge (a, b) of each face corner, a < b once sorted.
+        corners = np.stack([faces, np.roll(faces, -1, axis=1)], axis=-1).reshape(-1, 2)
+        edges, edge_of = np.unique(np.sort(corners, axis=1), axis=0, return_inverse=True)
+        midpoints = vertices[edges[:, 0]] + vertices[edges[:, 1]]
+        midpoints /= np.linalg.norm(midpoints, axis=1, keepdims=True)
+        mid = len(vertices) + edge_of.reshape(-1, 3)  # mid[:, k]: on the edge corner k -> k+1
+        vertices = np.vstack([vertices, midpoints])
+        a, b, c = faces.T
+        ab, bc, ca = mid.T
+        faces = np.vstack(
+            [np.stack(t, axis=1) for t in ((a, ab, ca), (ab, b, bc), (ca, bc, c), (ab, bc, ca))]
+        )
+
+    # UVs, corner by corner. Contiguous coordinates: numpy's vectorized arctan2 checks for
+    # overlap with its output by address range, which a strided column overreaches, and its
+    # scalar fallback rounds differently, so strided columns would give heap-dependent UVs.
+    x, y, z = np.ascontiguousarray(vertices.T)
+    # + 0.0 turns atan2's -0.0 on the seam into 0.0.
+    longitude = np.arctan2(y, x) + 0.0
+    u_vertex = np.where(longitude < 0.0, longitude + 2.0 * np.pi, longitude) / (2.0 * np.pi)
+    v_vertex = 0.5 + np.arctan2(z, np.hypot(x, y)) / np.pi
+    pole = (x == 0.0) & (y == 0.0)
+    u = u_vertex[faces]
+    off_pole = ~pole[faces]
+    u_max = np.where(off_pole, u, -np.inf).max(axis=1, keepdims=True)
+    u_min = np.where(off_pole, u, np.inf).min(axis=1, keepdims=True)
+    east = off_pole & (u_max - u_min > 0.5) & (u < 0.5)  # corners past the seam
+    u = u + east
+    u_pole = (u * off_pole).sum(axis=1, keepdims=True) / off_pole.sum(axis=1, keepdims=True)
+    u = np.where(off_pole, u, u_pole)
+    u /= u.max()
+    # One UV point per (vertex, side of the seam), one per corner on a pole.
+    key = np.where(off_pole, 2 * faces + east, -1 - np.arange(faces.size).reshape(faces.shape))
+    _, first, uv_faces = np.unique(key.reshape(-1), return_index=True, return_inverse=True)
+    corner_uv = np.stack([u.reshape(-1), v_vertex[faces].reshape(-1)], axis=1)
+    return TriangleMesh(
+        radius * vertices,
+        faces.astype(np.int64),
+        corner_uv[first],
+        uv_faces.reshape(faces.shape).astype(np.int64),
+    )
 
 
 def grid(nx: int = 4, ny: int = 3, size: float = 1.0) -> TriangleMesh:

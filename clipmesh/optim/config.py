@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 __all__ = ["PRESETS", "Config", "parse_clip_spec", "preset"]
@@ -33,11 +34,19 @@ class Config:
     elevation_beta: float = 5.0
     fov_deg: tuple[float, float] = (30.0, 90.0)
     distance: tuple[float, float] = (5.0, 12.0)  # in bounding-sphere radii
-    max_offset: float = 0.25  # NDC units (1 = half the image)
+    # Repositioning: the object moves in the world by up to this fraction of distance[0]
+    # along the horizontal x axis and the up axis (docs/FIDELITY.md: the reference's +-2 at
+    # distance 5, seen through its truncated focal length, is our +-0.32 * 5 = 1.6 radii).
+    reposition_limit: float = 0.32
     untextured_until: float = 0.5  # fraction of the run with half of each batch flat grey
+    texture_filter: str = "linear-mipmap-linear"  # trilinear, as the reference; or "linear"
+    # The light's ambient fraction of the albedo: the reference's Lambert has none; the
+    # shipped offline models were trained on renders with 0.1 (their preset keeps it).
+    ambient: float = 0.0
 
     # Maps.
     texture_res: int = 512
+    initial_alpha: float | None = None  # None: uniform random, as the reference code starts
     blur_kernel: int = 5
     blur_sigma: float = 3.0
     level: int = 0  # limit-surface level; the paper's operator is level 0
@@ -63,6 +72,10 @@ class Config:
     # Running.
     seed: int = 0
     device: str = "auto"  # auto, cpu, cuda, mps
+    # Same seed, device and thread count -> bit-identical result (torch's deterministic
+    # algorithms during the run, on the CPU; see README "Reproducibility"). Off: a little
+    # faster, not reproducible with more than one thread.
+    deterministic: bool = True
     progress_every: int = 10  # iterations between progress callbacks (with a state snapshot)
     checkpoint_every: int = 100  # iterations between checkpoints (0: never)
     object_views: int | None = None  # views framed on each object with its own prompt
@@ -74,6 +87,17 @@ class Config:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.texture_filter not in ("linear", "linear-mipmap-linear"):
+            raise ValueError(
+                "texture_filter must be 'linear' or 'linear-mipmap-linear', "
+                f"got {self.texture_filter!r}"
+            )
+        if self.initial_alpha is not None and not 0.0 <= self.initial_alpha <= 1.0:
+            raise ValueError(f"initial_alpha must be in [0, 1] or None, got {self.initial_alpha}")
+        if self.ambient < 0:
+            raise ValueError(f"ambient must be >= 0, got {self.ambient}")
+        if self.reposition_limit < 0:
+            raise ValueError(f"reposition_limit must be >= 0, got {self.reposition_limit}")
         if self.level < 0:
             raise ValueError(f"level must be >= 0, got {self.level}")
         if not self.clip_models:
@@ -81,8 +105,13 @@ class Config:
         self.clip_models = tuple(
             (str(n), None if t is None else str(t)) for n, t in self.clip_models
         )
-        self.fov_deg = tuple(self.fov_deg)
-        self.distance = tuple(self.distance)
+        self.fov_deg = tuple(float(x) for x in self.fov_deg)
+        self.distance = tuple(float(x) for x in self.distance)
+        for name, low, high in (("distance", 0.0, math.inf), ("fov_deg", 0.0, 180.0)):
+            pair = getattr(self, name)
+            if len(pair) != 2 or not low < pair[0] <= pair[1] < high:
+                raise ValueError(f"{name} must be (min, max) with {low} < min <= max < {high}, "
+                                 f"got {pair}")  # fmt: skip
 
     def to_dict(self) -> dict:
         """JSON-ready copy (tuples become lists)."""
@@ -105,7 +134,8 @@ class Config:
 
 
 #: ``paper``: the reference run exactly. ``standard``: a shorter run that keeps most of the
-#: quality. ``draft``: for a CPU, a first look in minutes.
+#: quality. ``draft``: for a CPU, a first look in minutes. ``offline``: sized for the shipped
+#: offline models, for machines without real CLIP weights.
 PRESETS: dict[str, dict] = {
     "paper": {},
     "standard": {
@@ -116,6 +146,30 @@ PRESETS: dict[str, dict] = {
         "level": 1,
     },
     "draft": {"iterations": 300, "batch": 4, "render_res": 224, "texture_res": 256},
+    # The shipped 64-pixel offline models (docs/OFFLINE_MODEL.md): renders at their input
+    # size, views closer than the paper's 5-12 radii (which would leave the object a few
+    # pixels wide), a learning rate that starts higher and falls tenfold so that a few hundred
+    # iterations reach what thousands do at the paper's rate, a stronger Laplacian to keep
+    # those larger steps smooth, and grey views all along for the shape. The end-to-end test,
+    # the quality benchmark and `make demo` run it.
+    "offline": {
+        "iterations": 600,
+        "batch": 8,
+        "render_res": 64,
+        "texture_res": 64,
+        "lr": 0.04,
+        "lr_decay": 1.0 / 600,
+        "laplacian_start": 100.0,
+        "untextured_until": 1.0,
+        "distance": (3.0, 6.0),
+        "fov_deg": (30.0, 60.0),
+        # The paper preset's image-space offsets (mean 0.22 NDC) at these closer views.
+        "reposition_limit": 0.22,
+        # The shipped models were trained on opaque objects lit with some ambient light.
+        "initial_alpha": 0.85,
+        "ambient": 0.1,
+        "clip_models": (("offline-shapes", None),),
+    },
 }
 
 

@@ -11,11 +11,12 @@ carries what was optimized until then.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,7 +25,13 @@ import torch
 
 from ..render.antialias import edge_neighbours
 from ..render.augment import random_backgrounds
-from ..render.camera import image_offsets, light_directions, sample_cameras
+from ..render.camera import (
+    Cameras,
+    light_directions,
+    reposition_shifts,
+    sample_cameras,
+    shift_cameras,
+)
 from ..render.renderer import render
 from ..scene import Scene
 from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
@@ -40,6 +47,7 @@ __all__ = [
     "generate",
     "load_guidance",
     "pick_device",
+    "training_cameras",
 ]
 
 log = logging.getLogger(__name__)
@@ -174,6 +182,45 @@ def generate(
     prior_active = config.prior_weight > 0 and (prior is not None or config.prior_checkpoint)
     if config.clip_weight <= 0 and not prior_active:
         raise ValueError("clip_weight is 0 and there is no prior loss: nothing guides the run")
+    with _deterministic(config.deterministic, device):
+        return _generate(
+            scene, config, device, prior_active, on_progress, guidance, prior, checkpoint_dir,
+            resume,
+        )  # fmt: skip
+
+
+@contextlib.contextmanager
+def _deterministic(enabled: bool, device: torch.device) -> Iterator[None]:
+    """torch's deterministic algorithms for the run, restored after. On the CPU that makes a
+    seeded run bit-reproducible (with more than one thread, some reductions otherwise add in
+    another order each run, and the optimization amplifies the rounding); CUDA and MPS have no
+    deterministic kernels for the renderer's scatter reductions, so there it is left off."""
+    if not enabled or device.type != "cpu":
+        if enabled:
+            log.info("runs on %s are not bit-reproducible (README: Reproducibility)", device)
+        yield
+        return
+    before = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before, warn_only=warn_only)
+
+
+def _generate(
+    scene: Scene,
+    config: Config,
+    device: torch.device,
+    prior_active: bool,
+    on_progress: Callable[[Progress], bool | None] | None,
+    guidance,
+    prior: Callable[[str], Sequence[torch.Tensor]] | None,
+    checkpoint_dir: str | Path | None,
+    resume: bool,
+) -> Result:
+    """``generate`` once the device is picked and determinism is set."""
     if guidance is None:
         guidance = load_guidance(config)
     rng = np.random.default_rng(config.seed)
@@ -300,7 +347,10 @@ def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.T
     """The loss terms of one iteration."""
     scene, states, config, guidance = ctx.scene, ctx.states, ctx.config, ctx.guidance
     prior_targets = ctx.prior_targets
-    early = it < config.untextured_until * config.iterations
+    # Grey views give only the shape a gradient: the reference renders them only while some
+    # mesh trains its vertices.
+    shapes_move = any(s.control.requires_grad for s in states)
+    early = shapes_move and it < config.untextured_until * config.iterations
 
     def views(centre, radius, n):
         return _render_views(ctx, mesh, centre, radius, n, early)
@@ -329,16 +379,23 @@ def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.T
             parts[f"prior:{state.obj.name}"] = config.prior_weight * guidance.loss(
                 own, targets=prior_targets[prompt]
             )
+    # Each moving mesh's term (in its unit-size frame), summed as the reference sums them.
     lap = [s.laplacian(s.control) for s in states if s.control.requires_grad]
     if lap:
-        parts["laplacian"] = laplacian * torch.stack(lap).mean()
+        parts["laplacian"] = laplacian * torch.stack(lap).sum()
     return parts
 
 
-def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> torch.Tensor:
-    """Render n augmented views framed on (centre, radius): [n,res,res,3]. All randomness
-    comes from the run's generator (on the CPU), so runs are reproducible and resumable."""
-    config, generator, device, res = ctx.config, ctx.generator, ctx.device, ctx.res
+def training_cameras(
+    config: Config,
+    n: int,
+    generator: torch.Generator,
+    centre: np.ndarray,
+    radius: float,
+) -> tuple[Cameras, torch.Tensor]:
+    """n random training views framed on (centre [3], radius) and their light positions
+    [n,3] (CPU): the paper's cameras, moved by the repositioning when it is on, lit from
+    around the direction from the object to each camera (as the reference's light)."""
     cameras = sample_cameras(
         n,
         generator=generator,
@@ -349,18 +406,27 @@ def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> t
         fov=config.fov_deg,
         distance=config.distance,
     )
-    lights = light_directions(cameras, generator).to(device)
-    cameras = cameras.to(device)
+    if config.reposition:
+        # The object moves, not the camera's aim: seen from the moved cameras.
+        limit = config.reposition_limit * config.distance[0] * radius
+        cameras = shift_cameras(cameras, reposition_shifts(n, generator, limit))
+    centre_t = torch.as_tensor(np.asarray(centre, dtype=np.float64))
+    return cameras, light_directions(cameras, generator, centre_t)
+
+
+def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> torch.Tensor:
+    """Render n augmented views framed on (centre, radius): [n,res,res,3]. All randomness
+    comes from the run's generator (on the CPU), so runs are reproducible and resumable."""
+    config, generator, device, res = ctx.config, ctx.generator, ctx.device, ctx.res
+    cameras, lights = training_cameras(config, n, generator, centre, radius)
+    cameras, lights = cameras.to(device), lights.to(device)
     if config.backgrounds:
         background = random_backgrounds(n, res, res, generator).to(device)
     else:
         background = torch.ones(1, res, res, 3, device=device)
-    offsets = None
-    if config.reposition:
-        offsets = image_offsets(n, generator, config.max_offset).to(device)
     textured = None
     if early:
-        textured = torch.arange(n, device=device) >= n // 2  # the first half untextured
+        textured = torch.arange(n, device=device) < n // 2  # the reference's first half textured
     return render(
         mesh,
         cameras,
@@ -369,7 +435,8 @@ def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> t
         light_pos=lights,
         layers=config.layers,
         textured=textured,
-        offsets=offsets,
+        filter=config.texture_filter,
+        ambient=config.ambient,
     ).image
 
 
@@ -393,20 +460,30 @@ def _load_prior(config: Config, guidance, device: torch.device):
 
 
 def _object_result(state: ObjectState, config: Config) -> ObjectResult:
+    """The state in object coordinates. What did not train comes back as the user gave it:
+    an object whose vertices stay is its own mesh, bit for bit; a map that stays is the
+    user's own array."""
+    obj = state.obj
     with torch.no_grad():
-        points, normals = state.rendered_points(world=False)
+        _, normals = state.rendered_points(world=False)
         albedo, normal_map = state.render_maps(config)
-        return ObjectResult(
-            name=state.obj.name,
-            vertices=points.cpu().numpy().astype(np.float64),
-            normals=normals.cpu().numpy().astype(np.float64),
-            faces=state.faces.cpu().numpy(),
-            uvs=state.uvs.cpu().numpy().astype(np.float64),
-            uv_faces=state.uv_faces.cpu().numpy(),
-            control_vertices=state.control.detach().cpu().numpy().astype(np.float64),
-            albedo=albedo.detach().cpu().numpy().astype(np.float64),
-            normal_map=normal_map.detach().cpu().numpy().astype(np.float64),
-        )
+
+    def array(kept: np.ndarray | None, rendered: torch.Tensor, trains: bool) -> np.ndarray:
+        if kept is not None and not trains:
+            return np.array(kept, dtype=np.float64)
+        return rendered.detach().cpu().numpy().astype(np.float64)
+
+    return ObjectResult(
+        name=obj.name,
+        vertices=state.object_points(),
+        normals=normals.cpu().numpy().astype(np.float64),
+        faces=state.faces.cpu().numpy(),
+        uvs=state.uvs.cpu().numpy().astype(np.float64),
+        uv_faces=state.uv_faces.cpu().numpy(),
+        control_vertices=state.object_vertices(),
+        albedo=array(obj.albedo, albedo, "texture" in obj.trainable),
+        normal_map=array(obj.normal_map, normal_map, "normal_map" in obj.trainable),
+    )
 
 
 def _snapshot(params, optimizer) -> dict:

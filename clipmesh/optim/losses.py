@@ -9,9 +9,17 @@ __all__ = ["UniformLaplacian", "laplacian_weight", "lr_factor"]
 
 
 class UniformLaplacian:
-    """Mean squared distance of each control vertex to the mean of its one-ring.
+    """The reference's uniform Laplacian: the mean, over all 3N coordinates, of the squared
+    offset of each control vertex from the mean of its one-ring.
 
-    Built once from the control mesh's faces; loose vertices (no neighbours) contribute 0.
+    nvdiffmodeling's ``laplace_regularizer_const`` (``src/regularizer.py``, which the reference
+    loop calls on the control mesh) computes ``mean((sum_j w_ij (x_j - x_i))^2)`` with
+    ``w_ij = 1 / |ring(i)|``: a mean over vertices *and* coordinates, so its weights (30
+    decaying to 0.6) were tuned against a third of the per-vertex squared length. Its ring
+    is built from each face's outgoing half-edges, which on a closed mesh is the one-ring;
+    on an open mesh it misses one neighbour of every boundary vertex, where we take the
+    whole one-ring (docs/FIDELITY.md). Built once from the control mesh's faces; loose
+    vertices (no neighbours) are left out of the mean.
     """
 
     def __init__(self, faces: np.ndarray, n_vertices: int, device: torch.device | str = "cpu"):
@@ -23,14 +31,14 @@ class UniformLaplacian:
         self.has_ring = torch.from_numpy(degree > 0).to(device)
 
     def __call__(self, vertices: torch.Tensor) -> torch.Tensor:
-        """vertices [n,3] -> scalar."""
+        """vertices [n,3] (any units) -> scalar, in those units squared."""
         a, b = self.edges[:, 0], self.edges[:, 1]
         ring_sum = (
             torch.zeros_like(vertices).index_add(0, a, vertices[b]).index_add(0, b, vertices[a])
         )
         ring_mean = ring_sum * self.inverse_degree.to(vertices.dtype)[:, None]
         offset = (vertices - ring_mean)[self.has_ring]
-        return offset.square().sum(dim=1).mean()
+        return offset.square().mean()
 
 
 def lr_factor(iteration: int, decay: float) -> float:

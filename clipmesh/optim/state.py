@@ -36,18 +36,41 @@ def _vertex_normals(positions: torch.Tensor, faces: torch.Tensor) -> torch.Tenso
     return normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-12)
 
 
+def unit_frame(vertices: np.ndarray) -> tuple[np.ndarray, float]:
+    """The reference's unit-size frame of a mesh: centre [3] and scale.
+
+    nvdiffmodeling's ``mesh.unit_size`` (which the reference applies to every mesh it loads):
+    ``(v - centre) * scale`` puts the bounding box's centre at the origin and its longest side
+    into [-1, 1], so the learning rate and the Laplacian weights mean the same for a 1 cm prop
+    as for a 10 m house. A mesh with no extent keeps scale 1.
+    """
+    low, high = vertices.min(0), vertices.max(0)
+    extent = float((high - low).max())
+    return (low + high) / 2, (2.0 / extent if extent > 0 else 1.0)
+
+
 @dataclass
 class ObjectState:
     """One object's parameters (trainable or frozen) and fixed operators, on a device.
 
+    Only an object whose vertices train is rendered as its Loop limit surface, and it trains
+    in its unit-size frame (``unit_frame``); every other object (frozen context, texture
+    only) is rendered as its own mesh, whose world positions and normals are computed once.
+
     Attributes:
         obj: the scene object it came from.
-        control: [n,3] control vertices, object coordinates (a leaf tensor).
-        albedo: [H,W,4] and normal_map: [H,W,3] maps (leaf tensors).
-        surface: the limit-surface operator, or None when rendering the control mesh itself.
+        control: [n,3] control vertices (a leaf tensor): in the unit-size frame when the
+            vertices train, else object coordinates.
+        albedo: [H,W,4] RGBA in [0,1] (a leaf tensor).
+        normal_map: [H,W,3] tangent-space normals in [-1,1] (a leaf tensor), the reference's
+            parameterization: an Adam step moves a normal by the learning rate, not twice it.
+        surface: the limit-surface operator, or None when rendering the mesh itself.
         faces, uvs, uv_faces: the rendered mesh's topology (tensors).
-        rotation [3,3], translation [3]: the object-to-world transform.
+        rotation [3,3], translation [3]: ``control`` -> world (the unit frame folded in).
+        frame_centre [3] (float64), frame_scale: ``control`` -> object coordinates is
+            ``control / frame_scale + frame_centre``.
         laplacian: the regularizer on the control mesh.
+        fixed: world positions and normals of an object whose vertices do not train.
     """
 
     obj: SceneObject
@@ -60,7 +83,13 @@ class ObjectState:
     uv_faces: torch.Tensor
     rotation: torch.Tensor
     translation: torch.Tensor
+    frame_centre: np.ndarray
+    frame_scale: float
     laplacian: UniformLaplacian
+    fixed: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    def __post_init__(self) -> None:
+        self._start = self.control.detach().cpu().numpy().astype(np.float64)
 
     @classmethod
     def build(
@@ -75,15 +104,18 @@ class ObjectState:
             # random start the optimized textures get.
             albedo = np.broadcast_to(np.array([0.5, 0.5, 0.5, 1.0]), (4, 4, 4))
         else:
-            albedo = initial_albedo(size, rng)
-        normal_map = obj.normal_map
-        if normal_map is None:
+            albedo = initial_albedo(size, rng, config.initial_alpha)
+        if obj.normal_map is None:
             shape = albedo.shape[:2] if obj.frozen else (size, size)
-            normal_map = np.broadcast_to(np.array([0.5, 0.5, 1.0]), (*shape, 3))
-        level = config.level if obj.level is None else obj.level
+            normal_map = np.broadcast_to(np.array([0.0, 0.0, 1.0]), (*shape, 3))
+        else:
+            normal_map = 2.0 * np.asarray(obj.normal_map, dtype=np.float64) - 1.0
+        moves = "vertices" in obj.trainable
+        centre, scale = unit_frame(obj.vertices) if moves else (np.zeros(3), 1.0)
         surface = None
         faces, render_uvs, render_uv_faces = obj.faces, uvs, uv_faces
-        if config.limit_surface:
+        if moves and config.limit_surface:
+            level = config.level if obj.level is None else obj.level
             surface = LimitSurface(
                 obj.faces, len(obj.vertices), level, uvs=uvs, uv_faces=uv_faces, device=device
             )
@@ -93,19 +125,29 @@ class ObjectState:
             t = torch.tensor(np.ascontiguousarray(array), dtype=torch.float32, device=device)
             return t.requires_grad_(trainable)
 
-        return cls(
+        # control -> world: R (p / s + c) + t = (R / s) p + (R c + t).
+        rotation, translation = obj.transform[:3, :3], obj.transform[:3, 3]
+        state = cls(
             obj=obj,
-            control=tensor(obj.vertices, "vertices" in obj.trainable),
+            control=tensor((obj.vertices - centre) * scale, moves),
             albedo=tensor(albedo, "texture" in obj.trainable),
             normal_map=tensor(normal_map, "normal_map" in obj.trainable),
             surface=surface,
             faces=torch.as_tensor(faces, dtype=torch.int64, device=device),
             uvs=torch.as_tensor(np.asarray(render_uvs), dtype=torch.float32, device=device),
             uv_faces=torch.as_tensor(render_uv_faces, dtype=torch.int64, device=device),
-            rotation=tensor(obj.transform[:3, :3], False),
-            translation=tensor(obj.transform[:3, 3], False),
+            rotation=tensor(rotation / scale, False),
+            translation=tensor(rotation @ centre + translation, False),
+            frame_centre=centre,
+            frame_scale=scale,
             laplacian=UniformLaplacian(obj.faces, len(obj.vertices), device),
         )
+        if not moves:
+            # Its own mesh where the user put it: world positions from float64, as Blender
+            # places it, then the smooth normals the reference computes for every mesh.
+            world = torch.tensor(obj.world_vertices(), dtype=torch.float32, device=device)
+            state.fixed = (world, _vertex_normals(world, state.faces))
+        return state
 
     def parameters(self) -> list[torch.Tensor]:
         return [t for t in (self.control, self.albedo, self.normal_map) if t.requires_grad]
@@ -113,29 +155,56 @@ class ObjectState:
     def rendered_points(self, world: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Positions and unit normals [N,3] of the rendered mesh, in world (or object)
         coordinates."""
+        if world and self.fixed is not None:
+            return self.fixed
+        return self._points(world)
+
+    def _points(self, world: bool) -> tuple[torch.Tensor, torch.Tensor]:
         control = self.control
         if world:
             control = control @ self.rotation.T + self.translation
+        elif self.frame_scale != 1.0 or self.frame_centre.any():
+            centre = torch.as_tensor(self.frame_centre, dtype=control.dtype, device=control.device)
+            control = control / self.frame_scale + centre
         if self.surface is None:
             return control, _vertex_normals(control, self.faces)
         return self.surface(control), self.surface.normals(control)
 
-    def render_maps(self, config: Config) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The maps as rendered: optimized maps blurred (the paper's kernel 5, sigma 3), the
-        user's frozen maps as they are."""
+    def object_vertices(self) -> np.ndarray:
+        """[n,3] float64 control vertices in object coordinates: the user's own plus what
+        training moved them by, mapped out of the unit-size frame (so an untrained vertex
+        comes back exactly, not rounded through the float32 parameter)."""
+        own = np.array(self.obj.vertices, dtype=np.float64)
+        if not self.control.requires_grad:
+            return own
+        moved = self.control.detach().cpu().numpy().astype(np.float64) - self._start
+        return own + moved / self.frame_scale
+
+    def object_points(self) -> np.ndarray:
+        """[N,3] float64 rendered vertices in object coordinates: the limit surface of
+        ``object_vertices`` (its float64 operator), or the vertices themselves."""
+        control = self.object_vertices()
+        return control if self.surface is None else self.surface.matrix @ control
+
+    def render_maps(self, config: Config) -> tuple[torch.Tensor, torch.Tensor]:
+        """The maps as rendered, the normal map stored as (n + 1) / 2 (the renderer's
+        convention): optimized maps blurred (the paper's kernel 5, sigma 3), the user's frozen
+        maps as they are."""
         albedo, normal_map = self.albedo, self.normal_map
         if albedo.requires_grad:
             albedo = gaussian_blur(albedo, config.blur_kernel, config.blur_sigma)
         if normal_map.requires_grad:
             normal_map = gaussian_blur(normal_map, config.blur_kernel, config.blur_sigma)
-        return albedo, normal_map
+        return albedo, (normal_map + 1.0) * 0.5
 
     @torch.no_grad()
     def clamp_maps(self) -> None:
-        """Keep the maps in [0, 1] after each step (colours, alpha, encoded normals)."""
-        for t in (self.albedo, self.normal_map):
-            if t.requires_grad:
-                t.clamp_(0.0, 1.0)
+        """Keep the maps in range after each step: colours and alpha in [0, 1], normals in
+        [-1, 1] (the reference's clamps)."""
+        if self.albedo.requires_grad:
+            self.albedo.clamp_(0.0, 1.0)
+        if self.normal_map.requires_grad:
+            self.normal_map.clamp_(-1.0, 1.0)
 
 
 def scene_mesh(states: list[ObjectState], config: Config) -> RenderMesh:

@@ -32,7 +32,9 @@ __all__ = [
     "offset_matrix",
     "orbit_eye",
     "perspective",
+    "reposition_shifts",
     "sample_cameras",
+    "shift_cameras",
     "transform",
 ]
 
@@ -395,6 +397,48 @@ def image_offsets(
     """
     u = torch.rand(n, 2, generator=generator, dtype=torch.float64, device=generator.device)
     return ((2 * u - 1) * max_offset).to(dtype=dtype, device=device)
+
+
+def reposition_shifts(
+    n: int,
+    generator: torch.Generator,
+    limit: float,
+    *,
+    dtype: torch.dtype = torch.float32,
+    device: torch.device | str | None = None,
+) -> torch.Tensor:
+    """Random world-space moves of the object (DESIGN.md: "random repositioning").
+
+    The reference (``utils/camera.py``, ``CameraBatch.__getitem__``) translates the object by
+    ``U(-limit, limit)`` along the world's horizontal x axis and its up axis, whatever the
+    camera: seen from the side the move is along the view axis and only changes the object's
+    size, seen from the front it moves across the image. Our up axis is Z.
+
+    Args:
+        n: views B; limit: the largest move along each axis, world units.
+        generator: two uniforms per view, drawn in float64 on its device.
+
+    Returns:
+        [B,3] moves (dx, 0, dz). Apply with :func:`shift_cameras`.
+    """
+    u = torch.rand(n, 2, generator=generator, dtype=torch.float64, device=generator.device)
+    u = (2 * u - 1) * limit
+    shift = torch.stack([u[:, 0], torch.zeros_like(u[:, 0]), u[:, 1]], dim=-1)
+    return shift.to(dtype=dtype, device=device)
+
+
+def shift_cameras(cameras: Cameras, shift: torch.Tensor) -> Cameras:
+    """The cameras that see the scene moved by ``shift`` [B,3] (world units): every camera,
+    its target and its view moved by ``-shift``, which renders exactly what moving the
+    objects would (``view @ translate(shift)``), and keeps them where they are for
+    everything else (lights, shading positions)."""
+    shift = shift.to(device=cameras.view.device, dtype=cameras.view.dtype)
+    translate = torch.eye(4, dtype=shift.dtype, device=shift.device).repeat(len(shift), 1, 1)
+    translate[:, :3, 3] = shift
+    target = None if cameras.target is None else cameras.target - shift
+    return Cameras(
+        cameras.view @ translate, cameras.proj, cameras.eye - shift, cameras.fov_deg, target
+    )
 
 
 def apply_image_offsets(clip: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,14 @@ from torch import Tensor
 from .antialias import antialias, edge_neighbours
 from .camera import Cameras, apply_image_offsets, transform
 from .raster import Fragments, depth_peel, interpolate, interpolate_derivatives
-from .shading import composite_layers, diffuse, perturb_normals, vertex_tangents
+from .shading import (
+    DEFAULT_AMBIENT,
+    composite_layers,
+    diffuse,
+    perturb_normals,
+    two_sided_normals,
+    vertex_tangents,
+)
 from .texture import build_mipmaps, texture
 
 __all__ = ["RenderMesh", "Rendered", "render"]
@@ -77,6 +84,7 @@ def render(
     antialiased: bool = True,
     boundary: str = "wrap",
     filter: str = "linear",
+    ambient: float = DEFAULT_AMBIENT,
 ) -> Rendered:
     """Render B views of a mesh.
 
@@ -94,6 +102,8 @@ def render(
         boundary: texture addressing, "wrap" or "clamp".
         filter: texture filtering, "linear" (bilinear) or "linear-mipmap-linear" (trilinear,
             with the mip level from each pixel's UV footprint).
+        ambient: the light's ambient fraction of the albedo (``shading.diffuse``); the
+            reference's shading has none (0).
     """
     n_views = len(cameras)
     clip = transform(mesh.positions, cameras.clip_matrix)
@@ -102,9 +112,11 @@ def render(
     tris = mesh.tris.to(device=clip.device, dtype=torch.int64)
     peeled = depth_peel(clip, tris, resolution, layers)
 
-    frames = None
-    if mesh.normal_map is not None and light_pos is not None:
-        frames = vertex_tangents(mesh.positions, tris, mesh.uvs, mesh.uv_faces)
+    frames = faces = None
+    if light_pos is not None:
+        if mesh.normal_map is not None:
+            frames = vertex_tangents(mesh.positions, tris, mesh.uvs, mesh.uv_faces)
+        faces = _Faces(mesh.positions, tris, cameras.eye.to(clip))
 
     # Shade each layer's fragments, then composite them on the nearest layer's pixel list
     # (every pixel a deeper layer covers, the nearest covers too): no dense per-layer images.
@@ -112,7 +124,7 @@ def render(
     lookup = _TextureLookup(mesh, clip, tris, boundary, filter)
     rgb_layers, alpha_layers = [], []
     for frags in peeled:
-        rgb, alpha = _shade(mesh, frags, tris, frames, light_pos, textured, lookup)
+        rgb, alpha = _shade(mesh, frags, tris, frames, faces, light_pos, textured, lookup, ambient)
         if frags is not peeled[0]:
             slot = torch.searchsorted(covered, frags.pixel)
             rgb = rgb.new_zeros(len(covered), 3).index_copy(0, slot, rgb)
@@ -178,14 +190,27 @@ class _TextureLookup:
 FLAT_NORMAL = torch.tensor([0.5, 0.5, 1.0])
 
 
+class _Faces:
+    """What two-sided shading needs per fragment: its triangle's unit geometric normal and
+    the camera position of its view."""
+
+    def __init__(self, positions: Tensor, tris: Tensor, eye: Tensor):
+        a, b, c = (positions[tris[:, k]] for k in range(3))
+        cross = torch.linalg.cross(b - a, c - a)
+        self.normals = cross / cross.norm(dim=-1, keepdim=True).clamp_min(1e-20)
+        self.eye = eye
+
+
 def _shade(
     mesh: RenderMesh,
     frags: Fragments,
     tris: Tensor,
     frames,
+    faces: _Faces | None,
     light_pos: Tensor | None,
     textured: Tensor | None,
     lookup: _TextureLookup,
+    ambient: float,
 ) -> tuple[Tensor, Tensor]:
     """Colour [N,3] and alpha [N,1] of one layer's fragments."""
     uv = interpolate(mesh.uvs, frags, mesh.uv_faces)
@@ -207,4 +232,6 @@ def _shade(
     else:
         normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     position = interpolate(mesh.positions, frags, tris)
-    return diffuse(albedo, normal, position, light_pos[frags.view]), alpha
+    to_eye = faces.eye[frags.view] - position
+    normal = two_sided_normals(normal, faces.normals[frags.triangle], to_eye)
+    return diffuse(albedo, normal, position, light_pos[frags.view], ambient=ambient), alpha

@@ -37,6 +37,7 @@ __all__ = [
     "diffuse",
     "perturb_normals",
     "tangent_corner_index",
+    "two_sided_normals",
     "vertex_tangents",
 ]
 
@@ -228,6 +229,13 @@ def _reduce_to(grad: Tensor, like: Tensor) -> Tensor:
     return grad if grad.shape == like.shape else grad.sum_to_size(like.shape)
 
 
+def _tangent_normal(rgb: Tensor) -> Tensor:
+    """Stored (n + 1) / 2 -> tangent-space n, z clamped at 0 as the reference's shading does
+    (nvdiffmodeling's ``_perturb_normal``): a normal never points into the surface."""
+    m = rgb * 2.0 - 1.0
+    return torch.cat([m[..., 0:2], m[..., 2:3].clamp_min(0.0)], dim=-1)
+
+
 class _PerturbNormals(torch.autograd.Function):
     """``perturb_normals`` with a hand-derived backward.
 
@@ -253,7 +261,7 @@ class _PerturbNormals(torch.autograd.Function):
         inv_t = _dot(t, t).clamp_min_(tiny).rsqrt_()
         t.mul_(inv_t)
         b = _cross(n, t)
-        m = rgb * 2.0 - 1.0
+        m = _tangent_normal(rgb)
         my = m[..., 1:2] if sign is None else m[..., 1:2] * sign
         o = n * m[..., 2:3]
         o.addcmul_(t, m[..., 0:1]).addcmul_(b, my)
@@ -266,7 +274,7 @@ class _PerturbNormals(torch.autograd.Function):
     @torch.autograd.function.once_differentiable
     def backward(ctx, grad):
         normal, tangent, sign, rgb, n, t, b, out, inv_n, inv_t, inv_o = ctx.saved_tensors
-        m = rgb * 2.0 - 1.0
+        m = _tangent_normal(rgb)
         my = m[..., 1:2] if sign is None else m[..., 1:2] * sign
         g_o = torch.addcmul(grad, out, _dot(out, grad), value=-1.0).mul_(inv_o)
 
@@ -277,7 +285,8 @@ class _PerturbNormals(torch.autograd.Function):
                 g_sign = _reduce_to(g_by * m[..., 1:2], sign)
             if ctx.needs_input_grad[3]:
                 g_y = g_by if sign is None else g_by * sign
-                g_rgb = torch.cat([_dot(g_o, t), g_y, _dot(g_o, n)], dim=-1).mul_(2.0)
+                g_z = _dot(g_o, n) * (rgb[..., 2:3] > 0.5)  # the z clamp passes no gradient
+                g_rgb = torch.cat([_dot(g_o, t), g_y, g_z], dim=-1).mul_(2.0)
                 g_rgb = _reduce_to(g_rgb, rgb)
 
         g_normal = g_tangent = None
@@ -308,7 +317,8 @@ def perturb_normals(
 
     N = normalize(normal); T = normalize(tangent - (tangent . N) N) (Gram-Schmidt, so
     interpolated tangents need not be orthogonal or unit); B = sign * cross(N, T);
-    n_ts = 2 rgb - 1; result = normalize(n_ts.x T + n_ts.y B + n_ts.z N).
+    n_ts = 2 rgb - 1 with its z clamped at 0 (the reference's shading);
+    result = normalize(n_ts.x T + n_ts.y B + n_ts.z N).
 
     The flat colour (0.5, 0.5, 1) returns ``normalize(normal)`` (exactly, up to the rounding
     of the final normalization). A tangent parallel to the normal gives T = 0: only the
@@ -325,6 +335,38 @@ def perturb_normals(
         [...,3] unit normals (the broadcast shape of the inputs).
     """
     return _PerturbNormals.apply(normal, tangent, sign, normal_map_rgb)
+
+
+#: Below this cosine between the view direction and the shading normal, the normal bends
+#: toward the geometric one (nvdiffmodeling's ``NORMAL_THRESHOLD``).
+BEND_THRESHOLD = 0.1
+
+
+def two_sided_normals(shading: Tensor, geometric: Tensor, to_eye: Tensor) -> Tensor:
+    """Shading normals seen from the camera's side, as the reference shades (nvdiffmodeling's
+    ``bsdf_prepare_shading_normal`` with ``two_sided_shading=True``).
+
+    A surface whose geometric normal faces away from the camera (the back layer seen through
+    a transparent front, the inside of an open mesh) is shaded as its other side: both
+    normals flip. Then, where the shading normal turns away from the camera (grazing views,
+    strong normal maps), it bends toward the geometric normal:
+    ``lerp(geometric, shading, clamp((v . shading) / 0.1, 0, 1))``, not renormalized, as
+    the reference.
+
+    Args:
+        shading: [...,3] unit shading normals (e.g. from ``perturb_normals``).
+        geometric: [...,3] unit face normals of the fragments' triangles.
+        to_eye: [...,3] vectors from the fragment to the camera (any length > 0).
+
+    Returns:
+        [...,3] normals for ``diffuse`` (length at most 1). Differentiable.
+    """
+    view = _normalize(to_eye)
+    side = torch.where(_dot(geometric, view) > 0, 1.0, -1.0).to(shading.dtype)
+    shading = shading * side
+    geometric = geometric * side
+    weight = (_dot(view, shading) / BEND_THRESHOLD).clamp(0.0, 1.0)
+    return torch.lerp(geometric, shading, weight)
 
 
 class _Diffuse(torch.autograd.Function):

@@ -41,7 +41,7 @@ class CLIPMESH_PT_main(_Sidebar, bpy.types.Panel):
         if running is None and last is not None and last.status.message:
             icon = "ERROR" if last.status.state == "failed" else "INFO"
             _draw_message(layout.box(), last.status.message, icon)
-        layout.operator("clipmesh.add_template", icon="MESH_UVSPHERE")
+        layout.operator("clipmesh.add_template", icon="MESH_ICOSPHERE")
 
 
 class CLIPMESH_PT_settings(_Sidebar, bpy.types.Panel):
@@ -57,6 +57,12 @@ class CLIPMESH_PT_settings(_Sidebar, bpy.types.Panel):
         column = layout.column(align=True)
         for name in ("iterations", "batch", "render_res", "texture_res"):
             column.prop(settings, name)
+        column = layout.column(align=True)
+        column.prop(settings, "camera_distance", index=0, text="Camera Distance Min")
+        column.prop(settings, "camera_distance", index=1, text="Max")
+        column = layout.column(align=True)
+        column.prop(settings, "camera_fov", index=0, text="Field of View Min")
+        column.prop(settings, "camera_fov", index=1, text="Max")
         layout.prop(settings, "seed")
         layout.prop(settings, "device")
         layout.prop(settings, "preview_every")

@@ -149,7 +149,8 @@ def test_engine_geometry_imports_neither_torch_nor_bpy():
     code = (
         "import sys\n"
         "import clipmesh, clipmesh.geometry, clipmesh.worker.messages\n"
-        "clipmesh.geometry.uv_sphere(); clipmesh.geometry.validate_mesh\n"
+        "clipmesh.geometry.icosphere(); clipmesh.geometry.uv_sphere()\n"
+        "clipmesh.geometry.validate_mesh\n"
         "print(sorted(m for m in ('torch', 'bpy', 'scipy') if m in sys.modules))\n"
     )
     result = run_python(code)

@@ -2,9 +2,12 @@
 
 The script runs in a subprocess of this interpreter (the bpy module), with the tiny model and
 the main environment's worker; its .blend is read back here and its .glb re-imported with
-Blender's own glTF importer, the reference for what a game engine would load.
+Blender's own glTF importer, the reference for what a game engine would load. Its arguments
+and how they land on the scene's settings are checked in-process, against the engine's presets.
 """
 
+import importlib
+import importlib.util
 import subprocess
 import sys
 
@@ -14,7 +17,7 @@ from extension import ROOT
 
 EXT_NAME = "clipmesh_extension_headless_test"
 REGISTER = True
-pytestmark = [pytest.mark.blender, pytest.mark.slow]
+pytestmark = pytest.mark.blender
 
 
 @pytest.fixture
@@ -46,6 +49,7 @@ def _generate(scene_file, tiny_model, worker_python, tmp_path, *extra):
     return subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=tmp_path)
 
 
+@pytest.mark.slow
 def test_headless_run_writes_the_blend_and_a_glb_blender_reads_back(
     bpy, extension, scene_file, tiny_model, worker_python, tmp_path
 ):
@@ -96,6 +100,7 @@ def test_headless_run_writes_the_blend_and_a_glb_blender_reads_back(
     assert pixels.reshape(-1, 4)[:, :3].std() > 1e-3  # a real texture, not a blank
 
 
+@pytest.mark.slow
 def test_headless_run_names_a_missing_object_and_exits_2(
     scene_file, tiny_model, worker_python, tmp_path
 ):
@@ -108,6 +113,7 @@ def test_headless_run_names_a_missing_object_and_exits_2(
     assert not (tmp_path / "x.blend").exists()
 
 
+@pytest.mark.slow
 def test_headless_failure_exits_nonzero_with_the_reason(
     scene_file, tiny_model, worker_python, tmp_path
 ):
@@ -117,3 +123,85 @@ def test_headless_failure_exits_nonzero_with_the_reason(
     )  # fmt: skip
     assert result.returncode == 1, result.stdout + result.stderr
     assert "Generation failed" in result.stderr and "no-such-model" in result.stderr
+
+
+@pytest.fixture(scope="module")
+def script(extension):
+    """scripts/generate.py as a module (its main() does not run)."""
+    spec = importlib.util.spec_from_file_location(
+        "clipmesh_generate_script", ROOT / "scripts" / "generate.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_options_land_on_the_scene_settings(bpy, extension, script):
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    assert script.engine_presets() is config.PRESETS  # the enabled (here: the test's) extension
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    settings = bpy.context.scene.clipmesh
+    argv = ["generate.py", "--prompt", "a red cube", "--out", "x.blend", "--preset", "offline"]
+    script.configure(settings, script.parse_args(argv, config.PRESETS), config)
+    offline = config.preset("offline")
+    assert settings.preset == "offline"
+    assert (settings.iterations, settings.batch, settings.render_res) == (
+        offline.iterations,
+        offline.batch,
+        offline.render_res,
+    )
+    assert tuple(settings.camera_distance) == pytest.approx(offline.distance)
+    assert tuple(settings.camera_fov) == pytest.approx(offline.fov_deg)
+    assert (settings.clip_model, settings.clip_tag) == ("offline-shapes", "")
+    argv += ["--distance", "2.5", "4", "--fov", "20", "45", "--clip", "ViT-B-32:openai"]
+    script.configure(settings, script.parse_args(argv, config.PRESETS), config)
+    assert tuple(settings.camera_distance) == (2.5, 4.0)
+    assert tuple(settings.camera_fov) == (20.0, 45.0)
+    assert (settings.clip_model, settings.clip_tag) == ("ViT-B-32", "openai")
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        (("--distance", "6", "3"), "argument --distance: MIN must not exceed MAX, got 6 3"),
+        (("--distance", "0", "3"), "argument --distance: MIN and MAX must be positive"),
+        (("--fov", "30", "180"), "argument --fov: MAX must be below 180, got 180"),
+        (("--fov", "30"), "argument --fov: expected 2 arguments"),
+        (("--preset", "fast"), "argument --preset: invalid choice: 'fast'"),
+    ],
+)
+def test_bad_options_are_usage_errors(extension, script, capsys, options, message):
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    argv = ["generate.py", "--prompt", "x", "--out", "x.blend", *options]
+    with pytest.raises(SystemExit) as exit_info:
+        script.parse_args(argv, config.PRESETS)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+# The script run as Blender runs it (as __main__), with --help: it stops after parsing.
+HELP = """
+import runpy, sys
+sys.argv = [sys.argv[1], "--help"]
+try:
+    runpy.run_path(sys.argv[0], run_name="__main__")
+except SystemExit as end:
+    print("exit", end.code, "torch" in sys.modules)
+"""
+
+
+def test_the_script_offers_the_engine_presets_without_torch(tmp_path):
+    """With no extension enabled, the script reads the engine's presets from its folder's
+    copy of the extension (pure Python, no torch) before anything else runs."""
+    script_path = str(ROOT / "scripts" / "generate.py")
+    result = subprocess.run(
+        [sys.executable, "-c", HELP, script_path],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip().endswith("exit 0 False"), result.stdout + result.stderr
+    assert "{draft,offline,paper,standard}" in result.stdout
+    assert "--distance MIN MAX" in result.stdout and "--fov MIN MAX" in result.stdout

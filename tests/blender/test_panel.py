@@ -27,23 +27,64 @@ def _preset(name):
 
 
 FIELDS = ("iterations", "batch", "render_res", "texture_res")
+# The panel's camera fields and the engine Config's (min, max) ranges they stand for.
+FRAMING = {"camera_distance": "distance", "camera_fov": "fov_deg"}
+
+
+def _shown(settings) -> dict:
+    """The schedule, camera and model fields as the engine names them."""
+    shown = {f: getattr(settings, f) for f in FIELDS}
+    shown.update({field: tuple(getattr(settings, name)) for name, field in FRAMING.items()})
+    shown["clip_models"] = ((settings.clip_model, settings.clip_tag or None),)
+    return shown
+
+
+def _expected(values: dict) -> dict:
+    expected = {f: values[f] for f in FIELDS}
+    expected.update({field: pytest.approx(tuple(values[field])) for field in FRAMING.values()})
+    expected["clip_models"] = tuple(tuple(m) for m in values["clip_models"][:1])
+    return expected
 
 
 def test_defaults_are_the_draft_preset(settings):
     assert settings.preset == "draft"
-    draft = _preset("draft")
-    assert {f: getattr(settings, f) for f in FIELDS} == {f: draft[f] for f in FIELDS}
+    assert _shown(settings) == _expected(_preset("draft"))
     assert (settings.clip_model, settings.clip_tag) == ("ViT-B-32", "openai")
     assert settings.prior_weight == pytest.approx(_preset("paper")["prior_weight"])
 
 
-@pytest.mark.parametrize("name", ["paper", "standard", "draft"])
-def test_choosing_a_preset_fills_in_the_schedule(settings, name):
-    settings.preset = "paper" if name != "paper" else "standard"
+def test_every_engine_preset_is_offered(settings):
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    items = settings.bl_rna.properties["preset"].enum_items
+    assert sorted(item.identifier for item in items) == sorted(config.PRESETS)
+    assert "no download" in items["offline"].description
+
+
+@pytest.mark.parametrize("name", ["paper", "standard", "draft", "offline"])
+def test_choosing_a_preset_fills_in_the_schedule_and_cameras(settings, name):
+    settings.preset = "offline" if name != "offline" else "standard"
     settings.iterations = 7
+    settings.camera_distance, settings.camera_fov = (1.5, 2.0), (10.0, 20.0)
     settings.preset = name
-    values = _preset(name)
-    assert {f: getattr(settings, f) for f in FIELDS} == {f: values[f] for f in FIELDS}
+    assert _shown(settings) == _expected(_preset(name))
+
+
+def test_the_offline_preset_runs_the_shipped_model_at_its_framing(settings, extension):
+    session = importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    settings.preset = "offline"
+    name, overrides = session.config_overrides(settings)
+    built = config.preset(name, **overrides)
+    reference = config.preset("offline")
+    assert built.clip_models == (("offline-shapes", None),)
+    assert built.distance == pytest.approx(reference.distance)
+    assert built.fov_deg == pytest.approx(reference.fov_deg)
+    assert (built.iterations, built.batch, built.render_res, built.lr) == (
+        reference.iterations,
+        reference.batch,
+        reference.render_res,
+        reference.lr,
+    )
 
 
 def test_start_config_is_a_valid_engine_config(settings, extension):
@@ -61,6 +102,49 @@ def test_start_config_is_a_valid_engine_config(settings, extension):
     name, overrides = session.config_overrides(settings)
     built = config.preset(name, **overrides)
     assert built.prior_weight == pytest.approx(0.33) and built.prior_checkpoint == "/tmp/prior.pt"
+
+
+def test_start_config_carries_the_camera_framing(settings, extension):
+    session = importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    settings.camera_distance, settings.camera_fov = (2.5, 4.0), (20.0, 45.0)
+    name, overrides = session.config_overrides(settings)
+    assert overrides["distance"] == [2.5, 4.0] and overrides["fov_deg"] == [20.0, 45.0]
+    built = config.preset(name, **overrides)
+    assert built.distance == (2.5, 4.0) and built.fov_deg == (20.0, 45.0)
+    settings.camera_distance = (6.0, 3.0)  # typed the wrong way round: still a (min, max) range
+    assert session.config_overrides(settings)[1]["distance"] == [3.0, 6.0]
+
+
+class _Layout:
+    """Records what a panel's draw puts on it (the bpy module has no window to draw in)."""
+
+    def __init__(self, shown: list):
+        self.shown = shown
+
+    def prop(self, data, name, **options):
+        self.shown.append((data, name, options.get("index", -1)))
+
+    def _child(self, *_args, **_options):
+        return _Layout(self.shown)
+
+    column = row = box = split = _child
+
+    def __getattr__(self, _name):  # labels, operators, separators: not recorded
+        return lambda *args, **options: None
+
+
+def test_the_settings_panel_shows_the_schedule_and_camera_fields(bpy, settings, extension):
+    panel = importlib.import_module(EXT_NAME + ".clipmesh_addon.ui.panel")
+    shown: list = []
+    panel.CLIPMESH_PT_settings.draw(SimpleNamespace(layout=_Layout(shown)), bpy.context)
+    assert all(data == settings for data, _, _ in shown)
+    names = [(name, index) for _, name, index in shown]
+    assert all(name in settings.bl_rna.properties for name, _ in names)
+    for name in (*FIELDS, "preset"):
+        assert (name, -1) in names
+    for name in FRAMING:
+        assert (name, 0) in names and (name, 1) in names
 
 
 def test_progress_text(extension):

@@ -225,13 +225,13 @@ def test_add_template_operator(bpy, extension, scene):
         assert obj.name == "CLIP-Mesh Template"
         assert obj.name in scene.collection.objects
         assert tuple(obj.location) == pytest.approx((1.0, 2.0, 3.0))
-        assert len(obj.data.vertices) == 610
+        assert len(obj.data.vertices) == 642 and len(obj.data.polygons) == 1280
         assert obj.select_get() and not bpy.data.objects["Other"].select_get()
         assert obj.data.uv_layers.active is not None
         # The UVs went onto the loops in the right order: they equal the generator's corners.
         sa = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_arrays")
         arrays = sa.object_arrays(obj, bpy.context.evaluated_depsgraph_get())
-        sphere = importlib.import_module(EXT_NAME + ".clipmesh.geometry").uv_sphere()
+        sphere = importlib.import_module(EXT_NAME + ".clipmesh.geometry").icosphere()
         np.testing.assert_allclose(
             arrays.uvs[arrays.uv_faces], sphere.uvs[sphere.uv_faces], atol=1e-6
         )

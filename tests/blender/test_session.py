@@ -144,7 +144,8 @@ def test_two_object_scene_end_to_end(bpy, scene, session_module, worker, monkeyp
     # Object-local coordinates: the limit surface of the unit template, not its world copy.
     first, last = seen[0], seen[-1]
     radii = np.linalg.norm(first, axis=1)
-    assert 0.9 < radii.min() and radii.max() < 1.01
+    # Two steps from radius 0.99 (the world copy, scale 1.5 at x = 0.5, reaches 2).
+    assert 0.9 < radii.min() and radii.max() < 1.1
     assert np.abs(last - first).max() > 1e-4  # the vertices moved
     final = np.array([v.co for v in mesh.vertices])
     np.testing.assert_allclose(final, last, atol=1e-6)
@@ -172,6 +173,32 @@ def test_two_object_scene_end_to_end(bpy, scene, session_module, worker, monkeyp
     assert _restore(bpy, sphere) == {"FINISHED"}
     assert sphere.data == original
     assert _mesh_state(sphere.data) == before_sphere
+
+
+def test_the_start_message_carries_the_camera_framing(bpy, extension, session_module):
+    """The panel's camera ranges reach the worker as the Config's distance and fov_deg: in
+    the start request and through the wire (the worker builds its Config from these)."""
+    from io import BytesIO
+
+    protocol = importlib.import_module(EXT_NAME + ".clipmesh.protocol")
+    messages = importlib.import_module(EXT_NAME + ".clipmesh.worker.messages")
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    settings = bpy.context.scene.clipmesh
+    settings.prompt, settings.preset = "a red cube", "offline"
+    settings.camera_fov = (25.0, 50.0)
+    sphere = _sphere(bpy, level=0)
+    request = session_module.start_request(bpy.context, [sphere])
+    assert request.preset == "offline"
+    assert request.config["distance"] == list(config.PRESETS["offline"]["distance"])
+    assert request.config["fov_deg"] == [25.0, 50.0]
+    frame = protocol.encode("start", *messages.encode_start(request))
+    received = messages.decode_start(protocol.read_message(BytesIO(frame)))
+    assert received.config["distance"] == request.config["distance"]
+    assert received.config["fov_deg"] == [25.0, 50.0]
+    built = config.preset(received.preset, **received.config)
+    assert built.distance == tuple(config.PRESETS["offline"]["distance"])
+    assert built.fov_deg == (25.0, 50.0)
 
 
 def test_stop_mid_run_keeps_the_partial_result(bpy, scene, session_module, worker):

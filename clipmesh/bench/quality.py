@@ -1,0 +1,128 @@
+"""Quality of the method: how often a prompt of the offline vocabulary becomes that object.
+
+The end-to-end test's generation and both of its judges (``clipmesh.eval.judges``: the same
+END_TO_END_SETTINGS, ``CaptionJudge`` with ``offline-shapes-eval``, ``shape_distances``) over
+PROMPTS, twelve shape-and-colour captions fixed here: every shape of the vocabulary twice (the
+first six are one of each), in varied colours, none of them one of the end-to-end test's.
+Prompt ``i`` runs with seed ``i``, under ``end_to_end_mode`` (two torch threads, deterministic
+algorithms, both restored after): the figures are the same from one run to the next on one
+machine and torch version.
+
+Counts: ``caption_right``, the judge's top caption is the prompt; ``colour_right``, its colour
+word is the prompt's; ``shape_right``, the chamfer-closest primitive is the prompt's shape (so
+``caption_right`` <= ``colour_right``). Progress goes to the ``logging`` logger of this module
+(stderr), the JSON alone to stdout.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import torch
+
+from ..eval.judges import (
+    AZIMUTHS,
+    JUDGE_DISTANCE,
+    JUDGE_MODEL,
+    CaptionJudge,
+    end_to_end_mode,
+    end_to_end_run,
+    end_to_end_settings,
+    shape_distances,
+)
+from ..guidance.offline_vocabulary import caption, parse_caption
+
+__all__ = ["PROMPTS", "run"]
+
+log = logging.getLogger(__name__)
+
+#: (shape, colour) of the prompts, in order; prompt i is ``caption(*PROMPTS[i])``, seed i.
+PROMPTS = (
+    ("cube", "green"),
+    ("sphere", "red"),
+    ("cylinder", "yellow"),
+    ("cone", "blue"),
+    ("torus", "orange"),
+    ("pyramid", "purple"),
+    ("cube", "white"),
+    ("sphere", "black"),
+    ("cylinder", "gray"),
+    ("cone", "red"),
+    ("torus", "blue"),
+    ("pyramid", "yellow"),
+)
+
+
+def run(prompts: int | None = None, iterations: int | None = None) -> dict:
+    """Generate and judge the first ``prompts`` of PROMPTS (all by default); returns JSON.
+
+    ``iterations`` overrides the end-to-end settings' 600 (a smoke test of the plumbing; the
+    figures are then not the benchmark's).
+    """
+    if prompts is not None and prompts < 1:
+        raise ValueError(f"prompts must be at least 1, got {prompts}")
+    chosen = PROMPTS if prompts is None else PROMPTS[:prompts]
+    started = time.perf_counter()
+    rows = []
+    with end_to_end_mode():
+        judge = CaptionJudge(JUDGE_MODEL)
+        own_index = {text: i for i, text in enumerate(judge.captions)}
+        for seed, (shape, colour) in enumerate(chosen):
+            prompt = caption(shape, colour)
+            t0 = time.perf_counter()
+            scene, obj = end_to_end_run(prompt, seed, iterations=iterations)
+            generate_s = time.perf_counter() - t0
+            scores = judge.scores(scene, obj)
+            order = scores.argsort()[::-1]
+            picked = judge.captions[int(order[0])]
+            picked_shape, picked_colour = parse_caption(picked)
+            distances = shape_distances(obj)
+            closest = min(distances, key=distances.get)
+            own = own_index[prompt]
+            row = {
+                "prompt": prompt,
+                "seed": seed,
+                "shape": shape,
+                "colour": colour,
+                "picked_caption": picked,
+                "picked_shape": picked_shape,
+                "picked_colour": picked_colour,
+                # 1 = first; captions scoring strictly higher + 1.
+                "prompt_caption_rank": int((scores > scores[own]).sum()) + 1,
+                "prompt_caption_score": round(float(scores[own]), 4),
+                "picked_caption_score": round(float(scores[order[0]]), 4),
+                "top3": [judge.captions[int(i)] for i in order[:3]],
+                "closest_shape": closest,
+                "chamfer": {k: round(v, 4) for k, v in distances.items()},
+                "caption_right": picked == prompt,
+                "colour_right": picked_colour == colour,
+                "shape_right": closest == shape,
+                "generate_s": round(generate_s, 1),
+                "seconds": round(time.perf_counter() - t0, 1),
+            }
+            rows.append(row)
+            log.info(
+                "%d/%d %r: judge %r, closest %s (%.1f s)",
+                seed + 1,
+                len(chosen),
+                prompt,
+                picked,
+                closest,
+                row["seconds"],
+            )
+        threads = torch.get_num_threads()
+    return {
+        "benchmark": "quality",
+        "n": len(rows),
+        "caption_right": sum(r["caption_right"] for r in rows),
+        "shape_right": sum(r["shape_right"] for r in rows),
+        "colour_right": sum(r["colour_right"] for r in rows),
+        "seconds": round(time.perf_counter() - started, 1),
+        "threads": threads,
+        "deterministic": True,
+        "torch": torch.__version__,
+        "judge": {"model": JUDGE_MODEL, "distance_radii": JUDGE_DISTANCE, "azimuths": AZIMUTHS},
+        "settings": end_to_end_settings(iterations),
+        "prompts": rows,
+    }
