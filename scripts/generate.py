@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import math
 import os
 import sys
 from pathlib import Path
@@ -29,13 +28,6 @@ import bpy
 # installed extension alike).
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "clipmesh_headless"
-
-
-#: The camera-range options: option -> (exclusive upper bound or None, help).
-RANGE_OPTIONS = {
-    "distance": (None, "camera distance range, in radii of the optimized objects' bounding sphere"),
-    "fov": (180.0, "vertical field of view range of the cameras, in degrees"),
-}
 
 
 def parse_args(argv: list[str], presets) -> argparse.Namespace:
@@ -53,14 +45,8 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     parser.add_argument("--preset", choices=sorted(presets), default="draft")
     for name in ("iterations", "batch", "render_res", "texture_res", "seed", "preview_every"):
         parser.add_argument("--" + name.replace("_", "-"), dest=name, type=int)
-    for name, (_, text) in RANGE_OPTIONS.items():
-        parser.add_argument(
-            "--" + name,
-            nargs=2,
-            type=float,
-            metavar=("MIN", "MAX"),
-            help=text + " (default: the preset's)",
-        )
+    # The engine's own range options (stdlib only): the same checks as its command line.
+    _engine_module("cli.ranges").add_range_options(parser)
     parser.add_argument("--clip", help="CLIP model as NAME[:TAG], e.g. ViT-B-32:openai")
     parser.add_argument("--device", choices=("auto", "cuda", "mps", "cpu"))
     parser.add_argument("--prior", type=Path, help="a diffusion prior checkpoint")
@@ -68,21 +54,7 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     parser.add_argument("--offline", action="store_true", help="never download weights")
     parser.add_argument("--cache-dir", help="where model weights are cached")
     # Blender passes the script's own arguments after "--"; plain Python passes them directly.
-    args = parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])
-    for name, (upper, _) in RANGE_OPTIONS.items():  # the engine's command line checks the same
-        values = getattr(args, name)
-        if values is None:
-            continue
-        low, high = values
-        if not all(math.isfinite(v) and v > 0 for v in values):
-            parser.error(
-                f"argument --{name}: MIN and MAX must be positive numbers, got {low:g} {high:g}"
-            )
-        if low > high:
-            parser.error(f"argument --{name}: MIN must not exceed MAX, got {low:g} {high:g}")
-        if upper is not None and high >= upper:
-            parser.error(f"argument --{name}: MAX must be below {upper:g}, got {high:g}")
-    return args
+    return parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])
 
 
 def _enabled_extension():
@@ -117,8 +89,14 @@ def import_extension():
 def engine_presets() -> dict:
     """The engine's presets (``clipmesh.optim.config.PRESETS``) of the extension the run will
     use: the enabled one, else this folder's copy."""
+    return _engine_module("optim.config").PRESETS
+
+
+def _engine_module(name: str):
+    """A pure-Python module of the engine (``clipmesh.<name>``) in the extension the run will
+    use: the enabled one, else this folder's copy."""
     extension = _enabled_extension() or import_extension()
-    return extension.clipmesh.optim.config.PRESETS
+    return importlib.import_module(f"{extension.__name__}.clipmesh.{name}")
 
 
 def load_extension():
@@ -141,8 +119,8 @@ def configure(settings, args: argparse.Namespace, config) -> None:
             setattr(settings, name, getattr(args, name))
     if args.distance is not None:
         settings.camera_distance = args.distance
-    if args.fov is not None:
-        settings.camera_fov = args.fov
+    if args.fov_deg is not None:
+        settings.camera_fov = args.fov_deg
     if args.clip:
         name, tag = config.parse_clip_spec(args.clip)
         settings.clip_model, settings.clip_tag = name, tag or ""

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import math
 from pathlib import Path
 
 from ..geometry import triangulate_loops
@@ -16,6 +15,7 @@ from ..io import read_obj
 from ..io.export import write_json, write_objects, write_preview_grid
 from ..optim.config import PRESETS, Config, parse_clip_spec, preset
 from ..scene import Scene, SceneObject, template_sphere
+from .ranges import RANGE_OPTIONS, add_range_options
 
 log = logging.getLogger("clipmesh")
 
@@ -30,49 +30,13 @@ INT_OPTIONS = (
     "seed",
     "checkpoint_every",
 )
-#: Config fields of (min, max) ranges: option, field, exclusive upper bound (or None), help.
-RANGE_OPTIONS = (
-    (
-        "--distance",
-        "distance",
-        None,
-        "camera distance range, in radii of the optimized objects' bounding sphere "
-        "(default: the preset's)",
-    ),
-    (
-        "--fov",
-        "fov_deg",
-        180.0,
-        "vertical field of view range of the cameras, in degrees (default: the preset's)",
-    ),
-)
+#: The ablation switches (the paper's Table 2): flag -> the Config field it turns off.
 ABLATION_FLAGS = {
     "no_limit": "limit_surface",
     "no_backgrounds": "backgrounds",
     "no_reposition": "reposition",
     "no_high_res": "high_res",
 }
-
-
-class _Range(argparse.Action):
-    """``--OPTION MIN MAX``: a range of positive finite numbers, MIN <= MAX, MAX below
-    ``upper`` if one is given; anything else is a usage error (exit code 2) saying what."""
-
-    def __init__(self, option_strings, dest, upper: float | None = None, **kwargs) -> None:
-        self.upper = upper
-        super().__init__(option_strings, dest, nargs=2, type=float, **kwargs)
-
-    def __call__(self, parser, namespace, values, option_string=None) -> None:
-        low, high = values
-        if not all(math.isfinite(v) and v > 0 for v in values):
-            raise argparse.ArgumentError(
-                self, f"MIN and MAX must be positive numbers, got {low:g} {high:g}"
-            )
-        if low > high:
-            raise argparse.ArgumentError(self, f"MIN must not exceed MAX, got {low:g} {high:g}")
-        if self.upper is not None and high >= self.upper:
-            raise argparse.ArgumentError(self, f"MAX must be below {self.upper:g}, got {high:g}")
-        setattr(namespace, self.dest, (low, high))
 
 
 def add_parser(subparsers) -> None:
@@ -116,10 +80,7 @@ def add_parser(subparsers) -> None:
     )
     for name in INT_OPTIONS:
         parser.add_argument("--" + name.replace("_", "-"), type=int)
-    for option, field, upper, text in RANGE_OPTIONS:
-        parser.add_argument(
-            option, dest=field, action=_Range, upper=upper, metavar=("MIN", "MAX"), help=text
-        )
+    add_range_options(parser)
     parser.add_argument("--device", help="auto (default), cpu, cuda or mps")
     parser.add_argument(
         "--prior",

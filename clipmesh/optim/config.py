@@ -73,8 +73,8 @@ class Config:
     seed: int = 0
     device: str = "auto"  # auto, cpu, cuda, mps
     # Same seed, device and thread count -> bit-identical result (torch's deterministic
-    # algorithms during the run, on the CPU; see README "Reproducibility"). Off: a little
-    # faster, not reproducible with more than one thread.
+    # algorithms during the run, on the CPU; see README "Reproducibility"). Off: not
+    # reproducible with more than one thread (and no measurably faster at the draft's size).
     deterministic: bool = True
     progress_every: int = 10  # iterations between progress callbacks (with a state snapshot)
     checkpoint_every: int = 100  # iterations between checkpoints (0: never)

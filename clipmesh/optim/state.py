@@ -163,7 +163,7 @@ class ObjectState:
         control = self.control
         if world:
             control = control @ self.rotation.T + self.translation
-        elif self.frame_scale != 1.0 or self.frame_centre.any():
+        else:
             centre = torch.as_tensor(self.frame_centre, dtype=control.dtype, device=control.device)
             control = control / self.frame_scale + centre
         if self.surface is None:
