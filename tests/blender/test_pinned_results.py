@@ -1,0 +1,161 @@
+"""The results of one fixed scene, pinned bit for bit: what a refactor of the path from the
+scene to the optimizer must leave exactly as it was.
+
+The scene holds every kind of object the path treats differently: an optimized sphere (all
+parts, its own prompt, level 1, moved and scaled), a texture-only cube (rotated, scaled
+unevenly: its vertices take the local -> world path without being trained), a frozen plane
+with an image texture and a frozen cone with a plain material colour (the two fallbacks of a
+frozen object's colour). The run is the real worker on the tiny random CLIP, deterministic
+(the Config default), 2 torch threads.
+
+The pins are SHA-256 digests of the arrays Blender holds after the run (result vertices, the
+albedo and normal pixels), keyed by what makes float results differ between machines: the
+torch version and the CPU kernels it dispatches to. Where the key is not in the table the
+digests cannot be compared, and the test says so and skips; regenerate a key with
+``CLIPMESH_PIN_WRITE=1`` only for a change that means to alter results.
+"""
+
+import hashlib
+import importlib
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+EXT_NAME = "clipmesh_extension_pinned_test"
+REGISTER = True
+PINS = Path(__file__).resolve().parents[1] / "data" / "pinned_results.json"
+
+pytestmark = pytest.mark.blender
+
+
+def _machine_key(worker_python: str) -> str:
+    code = "import torch; print(torch.__version__, torch.backends.cpu.get_cpu_capability())"
+    out = subprocess.run(
+        [worker_python, "-c", code], capture_output=True, text=True, timeout=300, check=True
+    )
+    return " ".join(out.stdout.split())
+
+
+def _digest(array: np.ndarray) -> str:
+    array = np.ascontiguousarray(array, dtype=np.float32)
+    return hashlib.sha256(array.tobytes()).hexdigest()
+
+
+def _pixels(image) -> np.ndarray:
+    values = np.empty(len(image.pixels), dtype=np.float32)
+    image.pixels.foreach_get(values)
+    return values
+
+
+def _positions(mesh) -> np.ndarray:
+    values = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    mesh.vertices.foreach_get("co", values)
+    return values
+
+
+def _build_scene(bpy, tiny_model):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    settings = bpy.context.scene.clipmesh
+    settings.prompt = "a red cube on a floor"
+    settings.iterations, settings.batch = 6, 2
+    settings.render_res, settings.texture_res = 32, 16
+    settings.preview_every = 3
+    settings.clip_model, settings.clip_tag = tiny_model, ""
+    settings.device, settings.seed = "cpu", 7
+
+    bpy.ops.clipmesh.add_template()
+    sphere = bpy.context.view_layer.objects.active
+    sphere.name = "Sphere"
+    sphere.location, sphere.scale = (0.5, 0.2, 0.1), (1.5, 1.5, 1.5)
+    sphere.clipmesh.level, sphere.clipmesh.prompt = 1, "a red ball"
+
+    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(-1.5, 0.3, 0.0))
+    cube = bpy.context.view_layer.objects.active
+    cube.name = "Cube"
+    cube.rotation_euler, cube.scale = (0.3, 0.5, 0.9), (0.7, 1.3, 0.9)
+    cube.clipmesh.train_shape = cube.clipmesh.train_normal = False
+
+    bpy.ops.mesh.primitive_plane_add(size=5.0, location=(0.0, 0.0, -1.3))
+    plane = bpy.context.view_layer.objects.active
+    plane.name = "Floor"
+    image = bpy.data.images.new("floor", 8, 8, alpha=True)
+    image.pixels.foreach_set(np.random.default_rng(1).random(256).astype(np.float32))
+    material = bpy.data.materials.new("floor")
+    if material.node_tree is None:  # Blender 4.2
+        material.use_nodes = True
+    tree = material.node_tree
+    texture = tree.nodes.new("ShaderNodeTexImage")
+    texture.image = image
+    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
+    tree.links.new(texture.outputs["Color"], bsdf.inputs["Base Color"])
+    plane.data.materials.append(material)
+    plane.clipmesh.role = "FROZEN"
+
+    bpy.ops.mesh.primitive_cone_add(vertices=12, location=(1.8, -1.0, -0.5))
+    cone = bpy.context.view_layer.objects.active
+    cone.name = "Cone"
+    paint = bpy.data.materials.new("paint")
+    if paint.node_tree is None:
+        paint.use_nodes = True
+    paint_bsdf = next(n for n in paint.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+    paint_bsdf.inputs["Base Color"].default_value = (0.05, 0.4, 0.8, 1.0)
+    cone.data.materials.append(paint)
+    cone.clipmesh.role = "FROZEN"
+    return [sphere, cube, plane, cone]
+
+
+def _results(bpy, objects) -> dict:
+    digests = {}
+    for obj in objects:
+        if obj.clipmesh.role == "FROZEN":
+            continue
+        digests[f"{obj.name}.vertices"] = _digest(_positions(obj.data))
+        for node in obj.data.materials[0].node_tree.nodes:
+            if node.type == "TEX_IMAGE":
+                digests[f"{obj.name}.{node.name.lower()}"] = _digest(_pixels(node.image))
+    return digests
+
+
+def test_a_mixed_scene_gives_the_pinned_results(bpy, extension, tiny_model, worker_python):
+    session = importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
+    worker_env = importlib.import_module(EXT_NAME + ".clipmesh_addon.worker_env")
+    objects = _build_scene(bpy, tiny_model)
+    worker = worker_env.WorkerSettings(
+        python=worker_python, cache_dir="", offline=True, site_packages=""
+    )
+    threads = {"OMP_NUM_THREADS": "2", "MKL_NUM_THREADS": "2"}
+    saved = {k: os.environ.get(k) for k in threads}
+    os.environ.update(threads)
+    try:
+        run = session.Session.start(bpy.context, objects, worker)
+        status = run.run_blocking()
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+        session.shutdown()
+    assert status.state == "finished", status.message
+    digests = _results(bpy, objects)
+    assert sorted(digests) == [
+        "Cube.albedo",
+        "Cube.normal",
+        "Cube.vertices",
+        "Sphere.albedo",
+        "Sphere.normal",
+        "Sphere.vertices",
+    ]
+
+    key = _machine_key(worker_python)
+    pins = json.loads(PINS.read_text()) if PINS.exists() else {}
+    if os.environ.get("CLIPMESH_PIN_WRITE") == "1":
+        pins[key] = digests
+        PINS.write_text(json.dumps(pins, indent=2, sort_keys=True) + "\n")
+    if key not in pins:
+        pytest.skip(f"no pinned results for {key!r} (pinned: {sorted(pins)})")
+    assert digests == pins[key]
