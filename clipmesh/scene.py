@@ -12,7 +12,14 @@ import numpy as np
 
 from .geometry import MeshError, icosphere, uv_sphere, validate_mesh
 
-__all__ = ["TRAINABLE", "Scene", "SceneObject", "initial_albedo", "template_sphere"]
+__all__ = [
+    "TRAINABLE",
+    "Scene",
+    "SceneObject",
+    "initial_albedo",
+    "plain_color",
+    "template_sphere",
+]
 
 #: What an object may optimize; an empty set means frozen (it only gives context).
 TRAINABLE = frozenset({"vertices", "texture", "normal_map"})
@@ -21,6 +28,12 @@ TRAINABLE = frozenset({"vertices", "texture", "normal_map"})
 #: shape may cheat its genus); the reference code's ``init_c`` is parsed but never used, so its
 #: alpha starts uniform random like the colour (``Config.initial_alpha`` None).
 INITIAL_ALPHA = 0.85
+
+#: Condition number above which an object's transform counts as singular (a zero scale).
+MAX_CONDITION = 1e10
+
+#: Side of the map that paints an object with one colour (:func:`plain_color`).
+PLAIN_SIZE = 4
 
 
 @dataclass
@@ -56,22 +69,64 @@ class SceneObject:
     level: int | None = None
 
     def __post_init__(self) -> None:
+        """Every check of one object, on whichever side builds it: Blender (where the user
+        reads the message first) and the worker (where the same data arrives untrusted).
+
+        Raises:
+            MeshError: for the mesh or its UVs; ValueError: for anything else; both name the
+                object.
+        """
+        try:
+            self._validate()
+        except MeshError as error:
+            raise MeshError(f"object {self.name!r}: {error}") from None
+        except ValueError as error:
+            raise ValueError(f"object {self.name!r}: {error}") from None
+
+    def _validate(self) -> None:
         self.vertices = np.asarray(self.vertices, dtype=np.float64)
         self.faces = np.asarray(self.faces, dtype=np.int64)
+        validate_mesh(self.vertices, self.faces)
         self.trainable = frozenset(self.trainable)
         unknown = self.trainable - TRAINABLE
         if unknown:
             raise ValueError(
-                f"object {self.name!r}: unknown trainable parts {sorted(unknown)}; "
-                f"choose from {sorted(TRAINABLE)}"
+                f"unknown trainable parts {sorted(unknown)}; choose from {sorted(TRAINABLE)}"
             )
         self.transform = np.asarray(self.transform, dtype=np.float64)
         if self.transform.shape != (4, 4) or not np.isfinite(self.transform).all():
-            raise ValueError(f"object {self.name!r}: transform must be a finite 4x4 matrix")
-        try:
-            validate_mesh(self.vertices, self.faces)
-        except MeshError as error:
-            raise MeshError(f"object {self.name!r}: {error}") from None
+            raise ValueError("transform must be a finite 4x4 matrix")
+        if np.linalg.cond(self.transform[:3, :3]) > MAX_CONDITION:
+            # Flat in world space: no normals to shade, no area for the guidance to see.
+            raise ValueError("its transform is singular (a zero scale?); fix or apply its scale")
+        if (self.uvs is None) != (self.uv_faces is None):
+            raise MeshError("UVs need both uvs and uv_faces")
+        if self.uvs is not None:
+            self._validate_uvs()
+        self.albedo = _map(self.albedo, 4, "albedo")
+        self.normal_map = _map(self.normal_map, 3, "normal_map")
+        if self.level is not None and (
+            not isinstance(self.level, int | np.integer)
+            or isinstance(self.level, bool)
+            or self.level < 0
+        ):
+            raise ValueError(f"its level must be an integer >= 0 or None, got {self.level!r}")
+        if self.prompt is not None and not isinstance(self.prompt, str):
+            raise ValueError("its prompt must be a string or None")
+
+    def _validate_uvs(self) -> None:
+        self.uvs = np.asarray(self.uvs, dtype=np.float64)
+        self.uv_faces = np.asarray(self.uv_faces, dtype=np.int64)
+        if self.uvs.ndim != 2 or self.uvs.shape[1] != 2:
+            raise MeshError(f"uvs must be a [T,2] array, got shape {self.uvs.shape}")
+        if self.uv_faces.shape != self.faces.shape:
+            raise MeshError(
+                f"uv_faces has shape {self.uv_faces.shape}, the faces {self.faces.shape}"
+            )
+        if self.uv_faces.size and (self.uv_faces.min() < 0 or self.uv_faces.max() >= len(self.uvs)):
+            raise MeshError(f"UV indices out of range 0..{len(self.uvs) - 1}")
+        if not np.isfinite(self.uvs).all():
+            raise MeshError("non-finite UV coordinates")
 
     @property
     def frozen(self) -> bool:
@@ -98,7 +153,7 @@ class Scene:
         if len(set(names)) != len(names):
             raise ValueError(f"object names must be unique, got {names}")
         if all(o.frozen for o in self.objects):
-            raise ValueError("every object is frozen: nothing to optimize")
+            raise ValueError("every object is frozen or has nothing to optimize")
 
     def bounding_sphere(self, include_frozen: bool = False) -> tuple[np.ndarray, float]:
         """Centre [3] and radius of the sphere around the world-space bounding box of the
@@ -141,3 +196,27 @@ def initial_albedo(
     if alpha is None:
         return np.concatenate([rgb, generator.random((size, size, 1))], axis=-1)
     return np.concatenate([rgb, np.full((size, size, 1), alpha)], axis=-1)
+
+
+def plain_color(
+    color: np.ndarray, faces: int, uvs: np.ndarray | None, uv_faces: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(albedo [4,4,4], uvs, uv_faces) that paint a mesh of ``faces`` triangles with one RGBA
+    ``color``: its own UVs when it has them; else one UV point that every corner samples (an
+    xatlas atlas of a large context mesh would cost seconds for nothing)."""
+    albedo = np.tile(np.asarray(color, dtype=np.float64), (PLAIN_SIZE, PLAIN_SIZE, 1))
+    if uvs is None or uv_faces is None:
+        uvs, uv_faces = np.full((1, 2), 0.5), np.zeros((faces, 3), dtype=np.int64)
+    return albedo, uvs, uv_faces
+
+
+def _map(image: np.ndarray | None, channels: int, what: str) -> np.ndarray | None:
+    """A map as a [H,W,channels] array with finite values, or None."""
+    if image is None:
+        return None
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != channels or 0 in image.shape:
+        raise ValueError(f"{what} must be an [H,W,{channels}] image, got shape {image.shape}")
+    if not np.isfinite(image).all():
+        raise ValueError(f"{what} has non-finite values")
+    return image

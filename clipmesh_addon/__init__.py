@@ -1,8 +1,9 @@
 """The Blender side of CLIP-Mesh (imports bpy, never torch).
 
-Scene properties, the N-panel, the add-on preferences, conversion between the scene and numpy
-arrays, and the worker session: the child process that runs the engine (``clipmesh``) and the
-``bpy.app.timers`` callback that applies its updates to the scene.
+Scene properties, the N-panel, the add-on preferences, the scene described for the engine
+(``scene_arrays``, ``scene_objects``), and the worker session: the child process that runs the
+engine (``clipmesh``), whose updates the Generate operator's modal event timer applies to the
+scene (``session``, ``result_objects``).
 """
 
 from . import lifecycle, preferences, properties, ui

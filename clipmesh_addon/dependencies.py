@@ -1,8 +1,8 @@
 """The engine's dependencies: what to install, how (per platform), and the probe that checks them.
 
 Pure functions and data, no bpy: :data:`REQUIREMENTS` (the one list of pins on the Blender side),
-:func:`install_command` (the pip commands "Install Dependencies" runs), :data:`PROBE_SCRIPT`
-(what "Check" runs in the worker's Python) with :func:`probe_argv`, :func:`parse_probe` and
+:func:`install_plan` (the pip commands that ``install_job`` runs), :data:`PROBE_SCRIPT` (what
+``worker_check`` runs in the worker's Python) with :func:`probe_argv`, :func:`parse_probe` and
 :func:`summarize_probe`.
 
 Where they go: ``pip install --target <extension user dir>/site-packages``, which only the
@@ -175,6 +175,23 @@ def parse_nvidia_smi(stdout: str) -> NvidiaSmi:
     return NvidiaSmi(None, reason="nvidia-smi lists no GPU")
 
 
+def run_captured(
+    argv: Sequence[str], timeout: float, **options: Any
+) -> subprocess.CompletedProcess[str]:
+    """Run ``argv`` to its end, its output captured as text (UTF-8 whatever the console's code
+    page, undecodable bytes replaced); raises what ``subprocess.run`` raises."""
+    return subprocess.run(
+        list(argv),
+        capture_output=True,
+        text=True,
+        encoding="utf-8",
+        errors="replace",
+        timeout=timeout,
+        check=False,
+        **options,
+    )
+
+
 def read_nvidia_smi(timeout: float = 10.0) -> NvidiaSmi:
     """Ask ``nvidia-smi`` (on ``PATH``) for the driver version and the GPUs. Never raises: a
     missing program, a failure, a timeout or output without a driver version give
@@ -184,15 +201,7 @@ def read_nvidia_smi(timeout: float = 10.0) -> NvidiaSmi:
         result = NvidiaSmi(None, reason="nvidia-smi is not on PATH (no NVIDIA driver)")
     else:
         try:
-            done = subprocess.run(
-                [smi, *NVIDIA_SMI_QUERY],
-                capture_output=True,
-                text=True,
-                encoding="utf-8",
-                errors="replace",
-                timeout=timeout,
-                check=False,
-            )
+            done = run_captured([smi, *NVIDIA_SMI_QUERY], timeout)
         except subprocess.TimeoutExpired:
             result = NvidiaSmi(None, reason=f"nvidia-smi did not answer within {timeout:g} s")
         except (OSError, subprocess.SubprocessError) as error:

@@ -2,7 +2,8 @@
 
 Registered under the extension's root package (``bl_ext.<repo>.clipmesh`` in Blender), as
 Blender looks them up. Besides the settings they keep the outcome of the last check and install
-(summary and last log lines) for :meth:`CLIPMESH_AddonPreferences.draw`.
+(summary and last log lines) for :meth:`CLIPMESH_AddonPreferences.draw`, which also shows a
+check or an install that is running (``worker_check``, ``install_job``).
 """
 
 from __future__ import annotations
@@ -12,7 +13,9 @@ import textwrap
 import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
-from .worker_env import ADDON_PACKAGE
+from .install_job import is_installing
+from .worker_check import running_check
+from .worker_env import ADDON_PACKAGE, worker_settings
 
 CHECK_STATES = [
     ("NONE", "Not Checked", "The worker has not been checked yet"),
@@ -74,22 +77,25 @@ class CLIPMESH_AddonPreferences(bpy.types.AddonPreferences):
     install_log_path: StringProperty(name="Install Log File", default="", subtype="FILE_PATH")
 
     def draw(self, context: bpy.types.Context) -> None:
-        from ..operators.install_dependencies import is_installing
-        from .worker_env import worker_settings
-
         layout = self.layout
         col = layout.column()
         col.prop(self, "worker_python")
         col.prop(self, "cache_dir")
         col.prop(self, "offline")
-        settings = worker_settings(context)
+        settings = worker_settings(self)
         layout.label(text=f"Dependencies go to: {settings.site_packages}", icon="FILE_FOLDER")
 
         row = layout.row()
         row.operator("clipmesh.check_worker", icon="CHECKMARK")
         row.operator("clipmesh.install_dependencies", icon="IMPORT")
 
-        if self.check_state != "NONE":
+        check = running_check()
+        if check is not None:
+            box = layout.box()
+            _label_lines(
+                box, f"Checking {check.settings.python} ({check.elapsed:.0f} s)...", "SORTTIME"
+            )
+        elif self.check_state != "NONE":
             box = layout.box()
             icon = "CHECKMARK" if self.check_state == "OK" else "ERROR"
             _label_lines(box, self.check_summary, icon)
@@ -116,6 +122,15 @@ def get_preferences(context: bpy.types.Context | None = None) -> CLIPMESH_AddonP
     context = bpy.context if context is None else context
     addon = context.preferences.addons.get(ADDON_PACKAGE)
     return None if addon is None else addon.preferences
+
+
+def redraw_preferences(context: bpy.types.Context) -> None:
+    """Redraw the open Preferences editors (what the check and install operators store there
+    changes while no event would redraw them)."""
+    for window in context.window_manager.windows:
+        for area in window.screen.areas:
+            if area.type == "PREFERENCES":
+                area.tag_redraw()
 
 
 classes = (CLIPMESH_AddonPreferences,)

@@ -63,7 +63,7 @@ ROLE_ITEMS = [
 
 
 class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
-    """The run: prompt, schedule, cameras, model, prior, device, preview."""
+    """The run: prompt, schedule, cameras, model, prior, device, viewport updates."""
 
     prompt: StringProperty(name="Prompt", description="What to generate", default="")
     preset: EnumProperty(
@@ -123,8 +123,8 @@ class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
     prior_weight: FloatProperty(name="Prior Weight", default=0.33, min=0.0, soft_max=2.0)
     seed: IntProperty(name="Seed", default=0, min=0)
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
-    preview_every: IntProperty(
-        name="Preview Every",
+    update_every: IntProperty(
+        name="Update Every",
         description="Iterations between viewport updates",
         default=10,
         min=1,

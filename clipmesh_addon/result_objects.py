@@ -144,20 +144,41 @@ def attach_result_mesh(
         raise ValueError(f"object {obj.name!r} is not a mesh (type {obj.type})")
     if obj.mode == "EDIT":
         raise ValueError(f"object {obj.name!r} is in edit mode; leave it first")
+    faces, uvs, uv_faces, positions = _checked_topology(faces, uvs, uv_faces, vertices)
+    mesh = _new_mesh(obj.name, faces, uvs, uv_faces, positions)
+    # Keep the object's slot count when it has object-linked materials (see the module doc),
+    # including a first slot that a previous run switched to the data link.
+    if obj.get(_SLOT_LINK_KEY) or any(slot.link == "OBJECT" for slot in obj.material_slots):
+        for _ in obj.material_slots:
+            mesh.materials.append(None)
+    previous = obj.data
+    if obj.clipmesh.original_mesh is None:
+        _keep_original(obj)
+        previous = None
+    elif previous == obj.clipmesh.original_mesh:
+        previous = None  # restored by hand; nothing to clean up
+    obj.data = mesh
+    if previous is not None:
+        _remove_result_data(previous)
+    log.debug("attached %d vertices, %d faces to %r", len(positions), len(faces), obj.name)
+    return mesh
+
+
+def _checked_topology(faces, uvs, uv_faces, vertices):
+    """(faces, uvs float32, uv_faces, positions [N,3] float32) checked for a Blender mesh;
+    zero positions for N = max index + 1 when ``vertices`` is None. ValueError otherwise."""
     faces = _index_array("faces", faces, 3)
     uv_faces = _index_array("uv_faces", uv_faces, 3)
     uvs = _float_rows("uvs", uvs, 2)
-    n_faces = len(faces)
-    if n_faces == 0:
+    if len(faces) == 0:
         raise ValueError("faces: the result mesh has no faces")
     if uv_faces.shape != faces.shape:
         raise ValueError(f"uv_faces: shape {uv_faces.shape} differs from faces {faces.shape}")
     if vertices is None:
-        n_verts = int(faces.max()) + 1
-        positions = np.zeros((n_verts, 3), dtype=np.float32)
+        positions = np.zeros((int(faces.max()) + 1, 3), dtype=np.float32)
     else:
         positions = _float_rows("vertices", vertices, 3)
-        n_verts = len(positions)
+    n_verts = len(positions)
     if faces.min() < 0 or faces.max() >= n_verts:
         raise ValueError(f"faces: vertex indices outside 0..{n_verts - 1}")
     if uv_faces.min() < 0 or uv_faces.max() >= len(uvs):
@@ -166,12 +187,19 @@ def attach_result_mesh(
     a, b, c = faces.T
     if np.any((a == b) | (b == c) | (a == c)):
         raise ValueError("faces: a triangle uses the same vertex twice")
+    return faces, uvs, uv_faces, positions
 
-    mesh = bpy.data.meshes.new(obj.name)
+
+def _new_mesh(
+    name: str, faces: np.ndarray, uvs: np.ndarray, uv_faces: np.ndarray, positions: np.ndarray
+) -> bpy.types.Mesh:
+    """A tagged mesh datablock: one triangle polygon per face, UV map, smooth shading."""
+    n_faces = len(faces)
+    mesh = bpy.data.meshes.new(name)
     mesh[RESULT_TAG] = True
     # add() + foreach_set builds the mesh in a few C-level copies; from_pydata walks Python
-    # lists (170 ms against about 55 ms for all of this function at 40k vertices).
-    mesh.vertices.add(n_verts)
+    # lists (170 ms against about 55 ms for all of attach_result_mesh at 40k vertices).
+    mesh.vertices.add(len(positions))
     mesh.loops.add(3 * n_faces)
     mesh.polygons.add(n_faces)
     mesh.attributes["position"].data.foreach_set("vector", positions.reshape(-1))
@@ -182,35 +210,24 @@ def attach_result_mesh(
     uv_layer.data.foreach_set("uv", uvs[uv_faces.reshape(-1)].reshape(-1))
     mesh.update(calc_edges=True)
     mesh.shade_smooth()
-
-    # Keep the object's slot count when it has object-linked materials (see the module doc),
-    # including a first slot that a previous run switched to the data link.
-    if obj.get(_SLOT_LINK_KEY) or any(slot.link == "OBJECT" for slot in obj.material_slots):
-        for _ in obj.material_slots:
-            mesh.materials.append(None)
-
-    settings = obj.clipmesh
-    previous = obj.data
-    if settings.original_mesh is None:
-        if not previous.use_fake_user:
-            previous.use_fake_user = True
-            obj[_FAKE_USER_KEY] = True
-        settings.original_mesh = previous
-        previous = None
-        disabled = []
-        for modifier in obj.modifiers:
-            if modifier.show_viewport or modifier.show_render:
-                disabled.append([modifier.name, modifier.show_viewport, modifier.show_render])
-                modifier.show_viewport = modifier.show_render = False
-        if disabled:
-            obj[_MODIFIERS_KEY] = json.dumps(disabled)
-    elif previous == settings.original_mesh:
-        previous = None  # restored by hand; nothing to clean up
-    obj.data = mesh
-    if previous is not None:
-        _remove_result_data(previous)
-    log.debug("attached %d vertices, %d faces to %r", n_verts, n_faces, obj.name)
     return mesh
+
+
+def _keep_original(obj: bpy.types.Object) -> None:
+    """Save the user's mesh for :func:`restore_original` (with a fake user, so that saving
+    the file keeps it), and switch off the modifiers the result already has applied."""
+    original = obj.data
+    if not original.use_fake_user:
+        original.use_fake_user = True
+        obj[_FAKE_USER_KEY] = True
+    obj.clipmesh.original_mesh = original
+    disabled = []
+    for modifier in obj.modifiers:
+        if modifier.show_viewport or modifier.show_render:
+            disabled.append([modifier.name, modifier.show_viewport, modifier.show_render])
+            modifier.show_viewport = modifier.show_render = False
+    if disabled:
+        obj[_MODIFIERS_KEY] = json.dumps(disabled)
 
 
 def restore_original(obj: bpy.types.Object) -> bool:

@@ -6,9 +6,9 @@ milliseconds. Nothing here imports the engine or torch.
 
 Conventions:
 
-- Vertices are world space (``matrix_world`` applied) and, separately, object-local; the engine
-  combines several objects into one scene, so it wants world space, while writing results back
-  onto an object's mesh datablock wants local space.
+- Vertices are object-local, with the object's ``matrix_world`` beside them: the engine keeps
+  each object in its own space and places it with that matrix (as Blender does), and results
+  come back in the same local space, ready for the object's mesh datablock.
 - Triangles come from ``Mesh.loop_triangles``: Blender's own triangulation, which handles concave
   n-gons (a fan from the first corner would produce flipped triangles) and matches what the
   viewport draws.
@@ -35,8 +35,7 @@ class MeshArrays:
 
     Attributes:
         name: the object's name.
-        vertices: [V,3] float64 world-space positions (modifiers applied).
-        local_vertices: [V,3] float64 object-local positions of the same vertices.
+        vertices: [V,3] float64 object-local positions (modifiers applied).
         triangles: [F,3] int64 vertex indices, Blender's triangulation (``loop_triangles``).
         uvs: [T,2] float64 UV points of the active UV map, or None when the mesh has none.
         uv_faces: [F,3] int64 indices into ``uvs`` per triangle corner, or None.
@@ -45,11 +44,15 @@ class MeshArrays:
 
     name: str
     vertices: np.ndarray
-    local_vertices: np.ndarray
     triangles: np.ndarray
     uvs: np.ndarray | None
     uv_faces: np.ndarray | None
     matrix_world: np.ndarray
+
+    def world_vertices(self) -> np.ndarray:
+        """[V,3] float64 world-space positions."""
+        matrix = self.matrix_world
+        return self.vertices @ matrix[:3, :3].T + matrix[:3, 3]
 
 
 def _matrix(matrix) -> np.ndarray:
@@ -116,11 +119,9 @@ def object_arrays(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> Mesh
         matrix = _matrix(evaluated.matrix_world)
     finally:
         evaluated.to_mesh_clear()
-    world = local @ matrix[:3, :3].T + matrix[:3, 3]
     return MeshArrays(
         name=obj.name,
-        vertices=world,
-        local_vertices=local,
+        vertices=local,
         triangles=triangles,
         uvs=uvs,
         uv_faces=uv_faces,

@@ -1,11 +1,11 @@
 """A generation run seen from Blender: scene -> start message -> worker -> updates -> scene.
 
-``Session.start`` reads the objects taking part (see :func:`start_request`), starts the worker
-and sends ``start``; ``Session.pump`` applies whatever the worker sent since the last call. The
-N-panel's modal operator pumps from a timer; headless runs (``scripts/generate.py``), where
-timers do not fire, call :meth:`Session.run_blocking`. Only one session runs at a time
-(:func:`active_session`), and :func:`shutdown` ends it on unregister, on loading another file
-and on quitting.
+``Session.start`` describes the objects taking part (``scene_objects.start_request``), starts
+the worker and sends ``start``; ``Session.pump`` applies whatever the worker sent since the
+last call. The N-panel's modal operator pumps from a timer; headless runs
+(``scripts/generate.py``), where timers do not fire, call :meth:`Session.run_blocking`. Only
+one session runs at a time (:func:`active_session`), and :func:`shutdown` ends it on
+unregister, on loading another file and on quitting.
 
 Blender data is looked up by name at every step, never held across steps: the user may undo,
 delete or rename while a run goes on, and a stale reference would crash, where a missing name
@@ -21,140 +21,21 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
-from ..clipmesh.geometry import MeshError, validate_mesh
 from ..clipmesh.protocol import Message, ProtocolError
 from ..clipmesh.worker import messages
-from . import result_objects, scene_arrays
+from ..clipmesh.worker.process import StreamEnd, WorkerFault, WorkerProcess
+from . import result_objects
+from .preferences import get_preferences
+from .scene_objects import StartError, start_request
 from .worker_env import WorkerSettings, worker_argv, worker_env, worker_settings
-from .worker_process import StreamEnd, WorkerFault, WorkerProcess
 
-__all__ = [
-    "Session",
-    "SessionError",
-    "active_session",
-    "config_overrides",
-    "shutdown",
-    "start_request",
-]
+__all__ = ["Session", "SessionError", "active_session", "shutdown"]
 
 log = logging.getLogger(__name__)
 
 
 class SessionError(RuntimeError):
     """A run cannot start (the message says which objects and why) or another one runs."""
-
-
-# --------------------------------------------------------------------------------------------
-# Scene -> start message
-
-
-def config_overrides(settings) -> tuple[str, dict]:
-    """(preset, overrides) of the scene's ``clipmesh`` settings, as the start message has them.
-
-    The panel's schedule and camera fields are always sent (choosing a preset fills them in);
-    the preset supplies everything the panel does not show. A camera range is sent as
-    (min, max) whichever order its two fields hold.
-    """
-    tag = settings.clip_tag.strip() or None
-    overrides = {
-        "iterations": settings.iterations,
-        "batch": settings.batch,
-        "render_res": settings.render_res,
-        "texture_res": settings.texture_res,
-        "distance": sorted(float(v) for v in settings.camera_distance),
-        "fov_deg": sorted(float(v) for v in settings.camera_fov),
-        "clip_models": [[settings.clip_model.strip(), tag]],
-        "seed": settings.seed,
-        "device": settings.device,
-        "prior_weight": settings.prior_weight if settings.use_prior else 0.0,
-        "prior_checkpoint": (
-            bpy.path.abspath(settings.prior_checkpoint) if settings.use_prior else None
-        ),
-    }
-    return settings.preset, overrides
-
-
-def _trainable(obj: bpy.types.Object) -> tuple[str, ...]:
-    props = obj.clipmesh
-    if props.role == "FROZEN":
-        return ()
-    flags = (
-        ("vertices", props.train_shape),
-        ("texture", props.train_texture),
-        ("normal_map", props.train_normal),
-    )
-    return tuple(part for part, on in flags if on)
-
-
-def _linear_to_srgb(color: Iterable[float]) -> tuple[float, ...]:
-    # The engine's maps hold display (sRGB-encoded) values, as CLIP sees images; Blender's
-    # colour sockets are linear.
-    c = np.clip(np.asarray(list(color), dtype=np.float64), 0.0, 1.0)
-    rgb = np.where(c[:3] <= 0.0031308, 12.92 * c[:3], 1.055 * c[:3] ** (1 / 2.4) - 0.055)
-    return (*rgb.tolist(), float(c[3]) if len(c) > 3 else 1.0)
-
-
-def _object_spec(obj: bpy.types.Object, depsgraph) -> messages.ObjectSpec:
-    """The object as the worker wants it; ValueError/MeshError naming it when it cannot be."""
-    arrays = scene_arrays.object_arrays(obj, depsgraph)
-    try:
-        validate_mesh(arrays.vertices, arrays.triangles)
-    except MeshError as error:
-        raise MeshError(f"{obj.name!r}: {error}") from None
-    if abs(np.linalg.det(arrays.matrix_world[:3, :3])) < 1e-12:
-        raise ValueError(f"{obj.name!r} has zero scale on an axis; apply or fix its scale")
-    trainable = _trainable(obj)
-    albedo = color = None
-    if not trainable:
-        base = scene_arrays.base_color(obj)
-        if isinstance(base, np.ndarray) and arrays.uvs is not None:
-            albedo = base
-        elif isinstance(base, np.ndarray):
-            color = _linear_to_srgb(base.reshape(-1, 4).mean(0))
-        else:
-            color = _linear_to_srgb(base)
-    return messages.ObjectSpec(
-        name=obj.name,
-        vertices=arrays.vertices,
-        faces=arrays.triangles,
-        matrix_world=arrays.matrix_world,
-        trainable=trainable,
-        uvs=arrays.uvs,
-        uv_faces=arrays.uv_faces,
-        albedo=albedo,
-        color=color,
-        prompt=obj.clipmesh.prompt.strip() or None,
-        level=obj.clipmesh.level,
-    )
-
-
-def start_request(context: bpy.types.Context, objects: Iterable[bpy.types.Object]):
-    """The :class:`messages.StartRequest` for these objects and the scene's settings.
-
-    Raises:
-        SessionError: listing every object that cannot take part and why, or saying what is
-            missing (a prompt, an object to optimize); nothing is started then.
-    """
-    settings = context.scene.clipmesh
-    objects = list(objects)
-    problems, specs = [], []
-    if not settings.prompt.strip():
-        problems.append("the prompt is empty")
-    if not objects:
-        problems.append("no objects are selected")
-    depsgraph = context.evaluated_depsgraph_get()
-    for obj in objects:
-        try:
-            specs.append(_object_spec(obj, depsgraph))
-        except (ValueError, MeshError) as error:
-            problems.append(str(error))
-    if specs and all(not s.trainable for s in specs) and not problems:
-        problems.append("every selected object is frozen or has nothing to optimize")
-    if problems:
-        raise SessionError("Cannot start: " + "; ".join(problems))
-    preset, overrides = config_overrides(settings)
-    preview = messages.Preview(every=settings.preview_every)
-    return messages.StartRequest(settings.prompt.strip(), specs, preset, overrides, preview)
 
 
 # --------------------------------------------------------------------------------------------
@@ -233,15 +114,16 @@ class Session:
         if active_session() is not None:
             raise SessionError("A generation is already running; stop it first")
         objects = list(context.selected_objects if objects is None else objects)
-        request = start_request(context, objects)
-        settings = settings or worker_settings(context)
+        try:
+            request = start_request(context, objects)
+        except StartError as error:
+            raise SessionError(str(error)) from None
+        settings = settings or worker_settings(get_preferences(context))
         try:
             worker = WorkerProcess(worker_argv(settings), worker_env(settings))
         except OSError as error:
             raise SessionError(f"{error}; set the worker's Python in the preferences") from None
-        targets = {
-            i: _Target(spec.name) for i, spec in enumerate(request.objects) if spec.trainable
-        }
+        targets = {i: _Target(o.name) for i, o in enumerate(request.objects) if not o.frozen}
         session = cls(request, worker, targets, int(request.config["texture_res"]))
         fields, arrays = messages.encode_start(request)
         if not worker.send("start", fields, arrays):
@@ -371,7 +253,7 @@ class Session:
     def _apply_update(self, message: Message, maps: dict[str, np.ndarray]) -> None:
         try:
             merged = Message(message.type, message.fields, {**message.arrays, **maps})
-            for state in messages.decode_state(merged, len(self.request.objects)):
+            for state in messages.decode_update(merged, len(self.request.objects)):
                 target = self.targets.get(state.index)
                 if target is None or not target.mesh_name:
                     raise ProtocolError(f"an update for object {state.index} before its topology")

@@ -1,8 +1,10 @@
 """Which Python runs the worker, and the command line and environment it is started with.
 
-The pure part (:func:`worker_argv`, :func:`worker_env`, :func:`extension_root`) needs no bpy;
-:func:`worker_settings` reads the add-on preferences when they are there, and the user
-directory comes from Blender's extension API (bpy is imported only inside those functions).
+Functions of their arguments: :func:`worker_settings` takes the add-on preferences (or None) as
+an argument and imports nothing of the add-on's; :func:`worker_argv`, :func:`worker_env` and
+:func:`extension_root` need no bpy. Only Blender's path and extension APIs are used, imported
+inside the functions that need them: :func:`user_dir` (where the dependencies go) and the
+blend-relative paths (``//...``) of :func:`worker_settings`.
 
 How the worker finds its code: ``PYTHONPATH`` is the extension root (the folder holding the
 engine package ``clipmesh/``), then the dependencies' ``site-packages`` that "Install
@@ -18,6 +20,7 @@ import sys
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 # The extension's root package: "bl_ext.user_default.clipmesh" in Blender, whatever name the
 # tests load the repository under. The add-on preferences are registered under this name.
@@ -28,6 +31,7 @@ USER_DIR_ENV = "CLIPMESH_USER_DIR"
 
 __all__ = [
     "ADDON_PACKAGE",
+    "WorkerPreferences",
     "WorkerSettings",
     "extension_root",
     "site_packages_dir",
@@ -103,21 +107,33 @@ def site_packages_dir(python: str, base: Path | None = None) -> Path:
     return base / f"site-packages-{hashlib.sha1(key).hexdigest()[:10]}"
 
 
-def worker_settings(context=None) -> WorkerSettings:
-    """The worker's settings from the add-on preferences; the defaults when they are not there
-    (the extension loaded without being enabled, e.g. headless): Blender's own Python, the
-    standard cache, online."""
-    from .preferences import get_preferences
+class WorkerPreferences(Protocol):
+    """What :func:`worker_settings` reads of the add-on preferences
+    (``preferences.CLIPMESH_AddonPreferences``; empty strings: the defaults)."""
 
-    prefs = get_preferences(context)
+    worker_python: str
+    cache_dir: str
+    offline: bool
+
+
+def _user_path(path: str) -> str:
+    """A path as the user typed it into the preferences: ``~`` expanded, ``//`` (Blender's
+    prefix for a path relative to the open blend file) resolved."""
+    import bpy
+
+    return os.path.expanduser(bpy.path.abspath(path))
+
+
+def worker_settings(prefs: WorkerPreferences | None) -> WorkerSettings:
+    """The worker's settings from the add-on preferences ``prefs``; with None (the extension
+    loaded without being enabled, e.g. headless) the defaults: Blender's own Python, the
+    standard cache, online."""
     python, cache_dir, offline = sys.executable, "", False
     if prefs is not None:
-        import bpy
-
         if prefs.worker_python.strip():
-            python = os.path.expanduser(bpy.path.abspath(prefs.worker_python.strip()))
+            python = _user_path(prefs.worker_python.strip())
         if prefs.cache_dir.strip():
-            cache_dir = os.path.expanduser(bpy.path.abspath(prefs.cache_dir.strip()))
+            cache_dir = _user_path(prefs.cache_dir.strip())
         offline = bool(prefs.offline)
     return WorkerSettings(
         python=python,

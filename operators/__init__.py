@@ -5,8 +5,9 @@ operators drive the worker session in ``clipmesh_addon``; the heavy work runs in
 process.
 """
 
+from ..clipmesh_addon.install_job import cancel_install
 from ..clipmesh_addon.registration import register_classes, unregister_classes
-from . import generate, install_dependencies
+from . import generate
 from .add_template import CLIPMESH_OT_add_template
 from .check_worker import CLIPMESH_OT_check_worker
 from .install_dependencies import CLIPMESH_OT_install_dependencies
@@ -25,5 +26,5 @@ def register():
 
 
 def unregister():
-    install_dependencies.cancel_install()  # a pip left running would outlive the extension
+    cancel_install()  # a pip left running would outlive the extension
     unregister_classes(classes)

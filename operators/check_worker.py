@@ -1,92 +1,26 @@
-"""Check the worker: does its Python import the engine's dependencies, and which devices it has.
+"""The Check Worker operator: does the worker's Python have what the engine needs, and which
+devices does it see.
 
-Where torch sees no CUDA device, ``nvidia-smi`` is asked here, in Blender's process (the
-worker runs on the same machine, so with the same driver), and the summary says whether the
-driver is too old for this torch's CUDA build, or the build is the CPU one.
+The check itself is ``clipmesh_addon.worker_check`` (no bpy). It can take up to
+``PROBE_TIMEOUT_S`` (importing torch from a cold disk), so in the UI the operator runs it in a
+thread and a timer looks for the outcome, leaving Blender usable meanwhile; headless (no window,
+no timers) it blocks. Either way the outcome goes into the add-on preferences and a report.
 """
 
 from __future__ import annotations
 
 import logging
-import subprocess
-from dataclasses import dataclass
-from typing import Any
 
 import bpy
 
-from ..clipmesh_addon.dependencies import (
-    cuda_problem,
-    parse_probe,
-    probe_argv,
-    read_nvidia_smi,
-    summarize_probe,
-)
-from ..clipmesh_addon.preferences import get_preferences
-from ..clipmesh_addon.worker_env import WorkerSettings, extension_root, worker_env, worker_settings
-from .install_dependencies import is_installing
+from ..clipmesh_addon import worker_check
+from ..clipmesh_addon.install_job import is_installing
+from ..clipmesh_addon.preferences import get_preferences, redraw_preferences
+from ..clipmesh_addon.worker_env import WorkerSettings, worker_settings
 
 log = logging.getLogger(__name__)
 
-# Importing torch from a cold disk, and CUDA's first initialisation, take tens of seconds.
-PROBE_TIMEOUT_S = 120.0
-_TAIL_LINES = 5
-
-
-@dataclass(frozen=True)
-class CheckResult:
-    """The outcome of one probe: ``ok``, what to tell the user, the probe's report (None when
-    the interpreter did not produce one), and why torch does not use the NVIDIA GPU there is
-    (``cuda_problem``; empty: nothing to say; the worker runs on the CPU then)."""
-
-    ok: bool
-    message: str
-    report: dict[str, Any] | None
-    cuda_problem: str = ""
-
-
-def check_worker(settings: WorkerSettings, timeout: float = PROBE_TIMEOUT_S) -> CheckResult:
-    """Run the probe in the worker's Python with the worker's environment (no bpy); where its
-    torch has no CUDA device, ask ``nvidia-smi`` (on ``PATH``) about the GPU and driver."""
-    fix = "set the worker Python in the add-on preferences (empty: Blender's own)"
-    try:
-        result = subprocess.run(
-            probe_argv(settings),
-            env=worker_env(settings),
-            # Not Blender's working directory, which may hold anything.
-            cwd=extension_root(),
-            capture_output=True,
-            text=True,
-            encoding="utf-8",
-            errors="replace",
-            timeout=timeout,
-            check=False,
-        )
-    except FileNotFoundError:
-        return CheckResult(False, f"Worker Python not found: {settings.python}; {fix}", None)
-    except PermissionError:
-        return CheckResult(False, f"Worker Python not executable: {settings.python}; {fix}", None)
-    except OSError as error:
-        return CheckResult(False, f"Cannot start {settings.python}: {error}; {fix}", None)
-    except subprocess.TimeoutExpired:
-        return CheckResult(
-            False, f"The worker's Python did not answer within {timeout:.0f} s", None
-        )
-    try:
-        report = parse_probe(result.stdout)
-    except ValueError as error:
-        tail = " | ".join((result.stderr or result.stdout).strip().splitlines()[-_TAIL_LINES:])
-        return CheckResult(
-            False, f"{settings.python} (exit {result.returncode}): {error}: {tail}; {fix}", None
-        )
-    nvidia = None
-    if (
-        not report.get("cuda")
-        and report.get("platform") != "darwin"
-        and "torch" in report.get("versions", {})
-    ):
-        nvidia = read_nvidia_smi()
-    ok, message = summarize_probe(report, nvidia)
-    return CheckResult(ok, message, report, cuda_problem(report, nvidia))
+_TIMER_S = 0.25
 
 
 class CLIPMESH_OT_check_worker(bpy.types.Operator):
@@ -98,24 +32,23 @@ class CLIPMESH_OT_check_worker(bpy.types.Operator):
     # would land in __annotations__, which Blender scans for properties.
     bl_options = {"REGISTER"}  # noqa: RUF012
 
+    _timer = None
+    _job = None  # the running worker_check.CheckJob (no annotation: Blender reads those as props)
+
     @classmethod
     def poll(cls, context: bpy.types.Context) -> bool:
         if is_installing():
             cls.poll_message_set("Wait for the install of the dependencies to finish")
             return False
+        if worker_check.running_check() is not None:
+            cls.poll_message_set("A check of the worker is running already")
+            return False
         return True
 
-    def execute(self, context: bpy.types.Context) -> set[str]:
-        settings = worker_settings(context)
-        window = getattr(context, "window", None)
-        if window is not None:
-            # It blocks for as long as torch takes to import; say so.
-            window.cursor_set("WAIT")
-        try:
-            result = check_worker(settings)
-        finally:
-            if window is not None:
-                window.cursor_set("DEFAULT")
+    def _conclude(
+        self, context: bpy.types.Context, settings: WorkerSettings, result: worker_check.CheckResult
+    ) -> set[str]:
+        """Keep the outcome in the preferences and report it."""
         log.info("worker check (%s): %s", settings.python, result.message)
         prefs = get_preferences(context)
         if prefs is not None:
@@ -127,3 +60,47 @@ class CLIPMESH_OT_check_worker(bpy.types.Operator):
             return {"FINISHED"}
         self.report({"ERROR"}, result.message)
         return {"CANCELLED"}
+
+    # -- headless: blocks until the probe is done -----------------------------------------------
+
+    def execute(self, context: bpy.types.Context) -> set[str]:
+        settings = worker_settings(get_preferences(context))
+        return self._conclude(context, settings, worker_check.check_worker(settings))
+
+    # -- in the UI: the probe runs in a thread, a timer looks for its outcome --------------------
+
+    def invoke(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        settings = worker_settings(get_preferences(context))
+        self._job = worker_check.start_check(settings)
+        wm = context.window_manager
+        # The progress cursor counts towards the probe's time-out: the check is alive.
+        wm.progress_begin(0, 100)
+        self._timer = wm.event_timer_add(_TIMER_S, window=context.window)
+        wm.modal_handler_add(self)
+        redraw_preferences(context)
+        return {"RUNNING_MODAL"}
+
+    def modal(self, context: bpy.types.Context, event: bpy.types.Event) -> set[str]:
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        job = self._job
+        if not job.done:
+            context.window_manager.progress_update(min(99, round(100 * job.elapsed / job.timeout)))
+            # The preferences show the seconds the check has taken.
+            redraw_preferences(context)
+            return {"PASS_THROUGH"}
+        self._end_feedback(context)
+        result = self._conclude(context, job.settings, job.result)
+        redraw_preferences(context)
+        return result
+
+    def cancel(self, context: bpy.types.Context) -> None:
+        # Blender ends the modal (a file loaded, the window closed): the thread finishes alone.
+        self._end_feedback(context)
+
+    def _end_feedback(self, context: bpy.types.Context) -> None:
+        wm = context.window_manager
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        wm.progress_end()

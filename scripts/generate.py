@@ -17,16 +17,21 @@ Exit codes: 0 done (or stopped), 1 the run failed, 2 bad arguments or objects.
 from __future__ import annotations
 
 import argparse
-import importlib.util
+import importlib
 import os
 import sys
 from pathlib import Path
 
 import bpy
 
-# The extension's root (this file is scripts/generate.py in the repository and in the
-# installed extension alike).
-ROOT = Path(__file__).resolve().parents[1]
+# Blender's --python runs this file without putting its folder on sys.path (plain Python does):
+# the extension loader sits beside it.
+_SCRIPTS = str(Path(__file__).resolve().parent)
+if _SCRIPTS not in sys.path:
+    sys.path.insert(0, _SCRIPTS)
+
+import extension_loader  # noqa: E402
+
 PACKAGE = "clipmesh_headless"
 
 
@@ -43,7 +48,7 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     parser.add_argument("--glb", type=Path, help="also export the optimized objects as .glb")
     parser.add_argument("--preview", type=Path, help="also render a preview .png (Cycles)")
     parser.add_argument("--preset", choices=sorted(presets), default="draft")
-    for name in ("iterations", "batch", "render_res", "texture_res", "seed", "preview_every"):
+    for name in ("iterations", "batch", "render_res", "texture_res", "seed", "update_every"):
         parser.add_argument("--" + name.replace("_", "-"), dest=name, type=int)
     # The engine's own range options (stdlib only): the same checks as its command line.
     _engine_module("cli.ranges").add_range_options(parser)
@@ -73,17 +78,8 @@ def import_extension():
     and the engine's pure-Python config: no torch)."""
     if PACKAGE in sys.modules:
         return sys.modules[PACKAGE]
-    spec = importlib.util.spec_from_file_location(
-        PACKAGE, ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[PACKAGE] = module
-    try:
-        spec.loader.exec_module(module)
-    except BaseException:
-        del sys.modules[PACKAGE]
-        raise
-    return module
+    # The folder this script sits in: scripts/ of the repository or of an installed copy.
+    return extension_loader.load_extension(extension_loader.ROOT, PACKAGE)
 
 
 def engine_presets() -> dict:
@@ -114,7 +110,7 @@ def configure(settings, args: argparse.Namespace, config) -> None:
     """Copy the arguments onto the scene's settings (what the panel would show)."""
     settings.prompt = args.prompt
     settings.preset = args.preset  # fills in the schedule, cameras and model
-    for name in ("iterations", "batch", "render_res", "texture_res", "seed", "preview_every"):
+    for name in ("iterations", "batch", "render_res", "texture_res", "seed", "update_every"):
         if getattr(args, name) is not None:
             setattr(settings, name, getattr(args, name))
     if args.distance is not None:
@@ -198,7 +194,8 @@ def run(args: argparse.Namespace, extension) -> int:
     except LookupError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    settings = worker_env.worker_settings(bpy.context)
+    preferences = extension.clipmesh_addon.preferences.get_preferences(bpy.context)
+    settings = worker_env.worker_settings(preferences)
     if args.python:
         settings.python = args.python
         settings.site_packages = str(worker_env.site_packages_dir(args.python))

@@ -1,7 +1,9 @@
-"""Loading the repository root as a Blender extension package (as Blender does), for tests.
+"""The repository root as a Blender extension package, for the tests.
 
-``LOAD_EXTENSION`` is source text, so that subprocess checks (what a fresh interpreter
-imports) run the very same loader as the in-process tests.
+The loading itself is the extension's own loader (``scripts/extension_loader.py``), the one the
+headless script and the benchmarks use. ``LOAD_EXTENSION`` is the source text that imports it
+in a fresh interpreter, so that subprocess checks (what a fresh interpreter imports) load the
+extension the same way as the in-process tests.
 """
 
 import importlib.util
@@ -10,39 +12,36 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = ROOT / "scripts"
 
-# Loads the repository root as the package ``name``; in a subprocess, argv[1] is the root and
-# argv[2] the name.
-LOAD_EXTENSION = """
-import importlib.util, sys
-from pathlib import Path
+if str(SCRIPTS) not in sys.path:
+    sys.path.insert(0, str(SCRIPTS))
 
-def load_extension(root, name):
-    spec = importlib.util.spec_from_file_location(
-        name, Path(root) / "__init__.py", submodule_search_locations=[str(root)]
+from extension_loader import load_extension, unload_extension  # noqa: E402
+
+__all__ = [
+    "LOAD_EXTENSION",
+    "ROOT",
+    "blender_scripts",
+    "load_extension",
+    "loader_source",
+    "run_python",
+    "unload_extension",
+]
+
+
+def loader_source(scripts: Path = SCRIPTS) -> str:
+    """Source text that imports ``sys`` and ``load_extension(root, name)`` from the loader in
+    ``scripts`` (an installed copy's own, or the repository's)."""
+    return (
+        "import sys\n"
+        f"sys.path.insert(0, {str(scripts)!r})\n"
+        "from extension_loader import load_extension\n"
     )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    try:
-        spec.loader.exec_module(module)
-    except BaseException:
-        del sys.modules[name]
-        raise
-    return module
-"""
 
 
-def load_extension(name: str, root: Path = ROOT):
-    """Import the extension at ``root`` under the package name ``name``."""
-    namespace: dict = {}
-    exec(LOAD_EXTENSION, namespace)
-    return namespace["load_extension"](root, name)
-
-
-def unload_extension(name: str) -> None:
-    """Forget the package ``name`` and its submodules."""
-    for module in [n for n in sys.modules if n == name or n.startswith(name + ".")]:
-        del sys.modules[module]
+# For ``python -c``: in a subprocess, argv[1] is the root and argv[2] the package name.
+LOAD_EXTENSION = loader_source()
 
 
 def run_python(code: str, *args: str) -> subprocess.CompletedProcess:

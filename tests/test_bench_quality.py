@@ -12,7 +12,7 @@ import torch
 
 from clipmesh.bench import quality
 from clipmesh.bench.__main__ import main
-from clipmesh.guidance.offline_vocabulary import COLOURS, SHAPES, caption
+from clipmesh.guidance.shipped import COLOURS, SHAPES, caption
 
 #: The end-to-end test's prompts (tests/test_end_to_end.py), which the benchmark avoids.
 END_TO_END_PROMPTS = {

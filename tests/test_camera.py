@@ -21,7 +21,6 @@ from clipmesh.render.camera import (
     image_offsets,
     light_directions,
     look_at,
-    offset_matrix,
     perspective,
     sample_cameras,
     transform,
@@ -269,9 +268,10 @@ def test_image_offsets_translate_ndc_only():
     torch.testing.assert_close(
         moved[..., :2] / moved[..., 3:], torch.from_numpy(ndc) + offsets[:, None]
     )
-    torch.testing.assert_close(
-        transform(torch.from_numpy(points), offset_matrix(offsets) @ matrix), moved
-    )
+    # The same as a translation in clip space (T @ proj @ view), applied to clip coordinates.
+    translate = torch.eye(4, dtype=F64).repeat(len(offsets), 1, 1)
+    translate[:, :2, 3] = offsets
+    torch.testing.assert_close(transform(torch.from_numpy(points), translate @ matrix), moved)
     again = image_offsets(len(eye), torch.Generator().manual_seed(3), 0.25, dtype=F64)
     torch.testing.assert_close(again, offsets)
 

@@ -96,6 +96,7 @@ def test_generate_writes_a_textured_result_and_resumes(tmp_path):
     """The whole command in-process, with the tiny model saved as a local weights file (the
     same loading path as real models): OBJ + MTL + PNG maps, config, preview, checkpoint."""
     from safetensors.torch import save_file
+    from small_runs import small_run_flags
     from tiny_clip import TINY_MODEL_NAME, make_tiny_clip
 
     from clipmesh.__main__ import main
@@ -108,24 +109,11 @@ def test_generate_writes_a_textured_result_and_resumes(tmp_path):
         "generate",
         "--prompt",
         "a red cube",
-        "--preset",
-        "draft",
         "--out",
         str(out),
         "--clip",
         f"{TINY_MODEL_NAME}:{weights}",
-        "--iterations",
-        "4",
-        "--batch",
-        "2",
-        "--render-res",
-        "32",
-        "--texture-res",
-        "16",
-        "--device",
-        "cpu",
-        "--checkpoint-every",
-        "2",
+        *small_run_flags(checkpoint_every=2),
     ]
     assert main(args) == 0
     for name in (

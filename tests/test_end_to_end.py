@@ -33,7 +33,7 @@ from clipmesh.eval.judges import (
     shape_distances,
     turned,
 )
-from clipmesh.guidance.offline_vocabulary import SHAPES
+from clipmesh.guidance.shipped import SHAPES
 
 pytestmark = pytest.mark.slow
 

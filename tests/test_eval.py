@@ -6,7 +6,7 @@ import logging
 
 import numpy as np
 import pytest
-import torch
+from small_runs import small_run_flags
 from tiny_clip import write_tiny_model_dir
 
 import clipmesh.optim.loop as loop
@@ -18,16 +18,10 @@ from clipmesh.eval.score import own_caption_credit, own_caption_rank, r_precisio
 from clipmesh.optim.config import preset
 
 CAPTIONS = ["a red cube.", "a blue cylinder.", "a yellow cone."]
-TINY = ["--preset", "draft", "--iterations", "1", "--batch", "1", "--render-res", "32"]
-TINY += ["--texture-res", "16", "--device", "cpu"]
+TINY = small_run_flags(iterations=1, batch=1)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

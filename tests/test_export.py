@@ -28,7 +28,6 @@ from clipmesh.io.export import (
 from clipmesh.optim.checkpoint import (
     CHECKPOINT_NAME,
     CheckpointError,
-    latest_checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
@@ -550,13 +549,13 @@ def test_checkpoint_with_arbitrary_objects_is_refused(tmp_path):
     assert list(tmp_path.iterdir()) == [path]
 
 
-def test_latest_checkpoint(tmp_path):
-    assert latest_checkpoint(tmp_path) is None
+def test_a_checkpoint_is_one_file_replaced_in_place(tmp_path):
     (tmp_path / f".{CHECKPOINT_NAME}.abc.tmp").write_bytes(b"partial")  # a killed save
-    assert latest_checkpoint(tmp_path) is None
     saved = save_checkpoint(tmp_path / CHECKPOINT_NAME, {"iteration": 10})
-    assert latest_checkpoint(tmp_path) == saved
-    save_checkpoint(saved, {"iteration": 20})  # replaced in place: still one file
-    assert latest_checkpoint(tmp_path) == saved
-    assert load_checkpoint(latest_checkpoint(tmp_path))["iteration"] == 20
-    assert latest_checkpoint(tmp_path / "no_such_folder") is None
+    assert saved == tmp_path / CHECKPOINT_NAME
+    save_checkpoint(saved, {"iteration": 20})
+    assert load_checkpoint(saved)["iteration"] == 20
+    # Only the checkpoint and the killed save's leftover: no temporary file of ours stays.
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [CHECKPOINT_NAME, f".{CHECKPOINT_NAME}.abc.tmp"]
+    )

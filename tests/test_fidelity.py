@@ -8,9 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from small_runs import SMALL as SMALL_RUN
-from small_runs import small_sphere
-from tiny_clip import make_tiny_guidance
+from small_runs import small_config, small_sphere
 
 import clipmesh.optim.loop as loop_module
 from clipmesh.geometry import grid, uv_sphere
@@ -23,13 +21,11 @@ from clipmesh.render import RenderMesh, held_out_camera, render
 from clipmesh.render.shading import two_sided_normals
 from clipmesh.scene import Scene, SceneObject, template_sphere
 
-#: Small runs without checkpoints, at the default Laplacian weight.
-SMALL = {**SMALL_RUN, "checkpoint_every": 0, "laplacian_start": Config().laplacian_start}
 
-
-@pytest.fixture(scope="module")
-def guidance():
-    return make_tiny_guidance(seed=0)
+def fidelity_config(**changes) -> Config:
+    """A small run (tests/small_runs.py) without checkpoints, at the default Laplacian weight."""
+    at_default_laplacian = {"checkpoint_every": 0, "laplacian_start": Config().laplacian_start}
+    return small_config(**{**at_default_laplacian, **changes})
 
 
 # ----------------------------------------------------------------------------------------------
@@ -87,7 +83,7 @@ def test_a_mesh_scaled_by_a_hundredth_or_a_hundred_gives_the_same_result_to_scal
     for scale in (0.01, 1.0, 100.0):
         sphere = small_sphere(scale)
         sphere.vertices = sphere.vertices * [1.0, 0.8, 1.2] + offset * scale
-        config = Config(**SMALL, seed=3, deterministic=True)
+        config = fidelity_config(seed=3, deterministic=True)
         results[scale] = generate(Scene([sphere], "a red cube"), config, guidance=guidance)
     unit = results[1.0].objects[0]
     start = small_sphere().vertices * [1.0, 0.8, 1.2] + offset
@@ -99,11 +95,11 @@ def test_a_mesh_scaled_by_a_hundredth_or_a_hundred_gives_the_same_result_to_scal
         np.testing.assert_allclose(results[scale].losses, results[1.0].losses, atol=1e-4)
 
 
-def test_the_unit_frame_maps_back_exactly_without_training():
+def test_the_unit_frame_maps_back_exactly_without_training(guidance):
     sphere = small_sphere(37.0)
     sphere.vertices = sphere.vertices + np.array([100.0, 0.0, -5.0])
-    config = Config(**{**SMALL, "iterations": 0})
-    out = generate(Scene([sphere], "a cup"), config, guidance=make_tiny_guidance(0)).objects[0]
+    config = fidelity_config(iterations=0)
+    out = generate(Scene([sphere], "a cup"), config, guidance=guidance).objects[0]
     assert np.array_equal(out.control_vertices, sphere.vertices)
 
 
@@ -131,7 +127,7 @@ def frozen(name: str, mesh, offset) -> SceneObject:
 def test_frozen_cube_and_plane_render_as_their_own_mesh_and_come_back_identical(guidance, make):
     mesh = make()
     obj = frozen("context", mesh, [0.3, -0.2, 0.1])
-    config = Config(**SMALL)
+    config = fidelity_config()
     state = ObjectState.build(obj, config, torch.device("cpu"), np.random.default_rng(0))
     cameras = held_out_camera(radius=1.5, distance=3.0)
     light = cameras.eye
@@ -165,9 +161,9 @@ def test_a_texture_only_object_keeps_its_own_vertices(guidance):
     obj = SceneObject(
         "box", mesh.vertices, mesh.faces, mesh.uvs, mesh.uv_faces, trainable={"texture"}
     )
-    start = generate(Scene([obj], "a red cube"), Config(**{**SMALL, "iterations": 0}),
+    start = generate(Scene([obj], "a red cube"), fidelity_config(iterations=0),
                      guidance=guidance).objects[0]  # fmt: skip
-    out = generate(Scene([obj], "a red cube"), Config(**SMALL), guidance=guidance).objects[0]
+    out = generate(Scene([obj], "a red cube"), fidelity_config(), guidance=guidance).objects[0]
     assert np.array_equal(out.vertices, mesh.vertices)
     assert np.array_equal(out.faces, mesh.faces)
     assert not np.array_equal(out.albedo, start.albedo)  # the texture did train
@@ -199,7 +195,7 @@ class RenderSpy:
 
 
 def test_cameras_frame_the_optimized_object_not_a_large_frozen_floor(guidance, monkeypatch):
-    config = Config(**{**SMALL, "iterations": 6, "batch": 4, "backgrounds": False})
+    config = fidelity_config(iterations=6, batch=4, backgrounds=False)
     floor = frozen("floor", grid(2, 2, size=40.0), [0.0, 0.0, -1.1])
     coverage = {}
     for name, objects in (("alone", [small_sphere()]), ("floor", [small_sphere(), floor])):
@@ -240,7 +236,7 @@ def test_repositioning_moves_along_world_x_and_up_whatever_the_camera():
 
 
 def test_no_grey_views_when_no_vertices_train(guidance, monkeypatch):
-    config = Config(**{**SMALL, "untextured_until": 1.0, "batch": 4})
+    config = fidelity_config(untextured_until=1.0, batch=4)
     spy = RenderSpy(monkeypatch)
     generate(Scene([small_sphere(trainable={"texture"})], "a cup"), config, guidance=guidance)
     assert spy.textured and all(t is None for t in spy.textured)
@@ -296,7 +292,7 @@ def test_the_normal_map_trains_in_minus_one_to_one_from_straight_up(guidance):
     """The reference's parameterization: tangent normals in [-1, 1], starting at (0, 0, 1),
     clamped to [-1, 1]: one Adam step moves a normal by about the learning rate."""
     sphere = small_sphere(trainable={"normal_map"})
-    config = Config(**{**SMALL, "iterations": 1, "lr": 0.01, "blur_kernel": 1})
+    config = fidelity_config(iterations=1, lr=0.01, blur_kernel=1)
     state = ObjectState.build(sphere, config, torch.device("cpu"), np.random.default_rng(0))
     assert torch.equal(state.normal_map[0, 0], torch.tensor([0.0, 0.0, 1.0]))
     out = generate(Scene([sphere], "a cup"), config, guidance=guidance).objects[0]

@@ -8,9 +8,8 @@ hand-normalized batch, and open_clip's preprocessing transform applied to a PIL 
 from __future__ import annotations
 
 import logging
-import time
+import socket
 import warnings
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -20,14 +19,22 @@ import torch
 import torch.nn.functional as F
 from devices import device_params
 from PIL import Image
-from tiny_clip import TINY_MODEL_NAME, make_tiny_clip, make_tiny_guidance, tiny_tokenizer
+from tiny_clip import (
+    TINY_MODEL_NAME,
+    guidance_from_models,
+    make_tiny_clip,
+    make_tiny_guidance,
+    tiny_tokenizer,
+)
 
-from clipmesh.guidance import ClipGuidance, ModelSpec, OfflineError, resolve_weights
+from clipmesh.guidance import ClipGuidance, ModelSpec, OfflineError, clip, resolve_weights
 
 # The pinned open_clip's pretrained config for ViT-B-32 / openai, written out by hand so a
 # change in what open_clip downloads shows up here.
 OPENAI_B32_REPO = "timm/vit_base_patch32_clip_224.openai"
 OPENAI_B32_FILE = "open_clip_model.safetensors"
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def smooth_images(batch: int, size: int, seed: int = 0) -> torch.Tensor:
@@ -41,19 +48,38 @@ def smooth_images(batch: int, size: int, seed: int = 0) -> torch.Tensor:
     return fine.permute(0, 2, 3, 1).contiguous()
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread() -> Iterator[None]:
-    # Tiny models gain nothing from intra-op threads, and on a busy machine (2 cores shared
-    # with other jobs) waiting at the thread barriers made these tests ~50x slower.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+@pytest.fixture
+def connections(monkeypatch: pytest.MonkeyPatch) -> list:
+    """The address of every socket connection attempted during the test, in order."""
+    attempts: list = []
+    real_connect, real_connect_ex = socket.socket.connect, socket.socket.connect_ex
+
+    def connect(sock: socket.socket, address) -> None:
+        attempts.append(address)
+        return real_connect(sock, address)
+
+    def connect_ex(sock: socket.socket, address) -> int:
+        attempts.append(address)
+        return real_connect_ex(sock, address)
+
+    monkeypatch.setattr(socket.socket, "connect", connect)
+    monkeypatch.setattr(socket.socket, "connect_ex", connect_ex)
+    return attempts
 
 
-@pytest.fixture(scope="module")
-def guidance() -> ClipGuidance:
-    return make_tiny_guidance(seed=0)
+@pytest.fixture
+def hub_calls(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
+    """How often the guidance asked the Hub for a file's metadata and for a download."""
+    calls = {"get_hf_file_metadata": 0, "hf_hub_download": 0}
+    for name in calls:
+        real = getattr(clip, name)
+
+        def counting(*args, _name=name, _real=real, **kwargs):
+            calls[_name] += 1
+            return _real(*args, **kwargs)
+
+        monkeypatch.setattr(clip, name, counting)
+    return calls
 
 
 def manual_embeddings(model: torch.nn.Module, images: torch.Tensor, size: int) -> torch.Tensor:
@@ -100,7 +126,7 @@ def test_encode_images_matches_open_clip_pil_preprocessing() -> None:
     # An independent path: open_clip's eval transform (PIL bicubic resize, ToTensor,
     # Normalize) on a uint8 PIL image, into the same model.
     model, tokenizer = make_tiny_clip(seed=0)
-    guidance = ClipGuidance.from_models([model], [tokenizer])
+    guidance = guidance_from_models([(model, tokenizer)])
     pixels = (smooth_images(1, 96, seed=3)[0].numpy() * 255).round().astype(np.uint8)
     preprocess = open_clip.image_transform(32, is_train=False)
     reference_input = preprocess(Image.fromarray(pixels))[None]
@@ -252,17 +278,6 @@ def test_models_are_frozen_and_stay_in_eval(guidance: ClipGuidance) -> None:
         guidance.eval()
 
 
-def test_from_models_equals_models_entries() -> None:
-    model, tokenizer = make_tiny_clip(seed=0)
-    entries = [(model, tokenizer, 32, open_clip.OPENAI_DATASET_MEAN, open_clip.OPENAI_DATASET_STD)]
-    a = ClipGuidance(models=entries)
-    b = ClipGuidance.from_models([model], tokenizer)
-    images = smooth_images(2, 48)
-    with torch.no_grad():
-        torch.testing.assert_close(a.encode_images(images)[0], b.encode_images(images)[0])
-        torch.testing.assert_close(a.loss(images, "x"), b.loss(images, "x"))
-
-
 @pytest.mark.parametrize("device", device_params(include_cpu=False))
 def test_accelerator_matches_cpu(device: str) -> None:
     # bf16 autocast on CUDA (float32 on MPS): embeddings close to the CPU float32 ones.
@@ -284,11 +299,14 @@ def test_accelerator_matches_cpu(device: str) -> None:
 
 
 def test_offline_error_names_model_file_and_cache(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    connections: list,
+    hub_calls: dict[str, int],
 ) -> None:
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
     cache = tmp_path / "hf-cache"
-    start = time.perf_counter()
     with (
         warnings.catch_warnings(record=True) as caught,
         caplog.at_level(logging.WARNING),
@@ -296,13 +314,14 @@ def test_offline_error_names_model_file_and_cache(
     ):
         warnings.simplefilter("always")
         ClipGuidance([ModelSpec("ViT-B-32", "openai")], offline=True, cache_dir=cache)
-    elapsed = time.perf_counter() - start
     message = str(error.value)
     for part in ("ViT-B-32", "openai", OPENAI_B32_REPO, OPENAI_B32_FILE, str(cache)):
         assert part in message
     assert "offline=True" in message
     assert caught == [] and caplog.records == []  # no retry warnings, nothing else either
-    assert elapsed < 5.0
+    # At once: not one request, not one connection (a timeout or retry loop would need them).
+    assert hub_calls == {"get_hf_file_metadata": 0, "hf_hub_download": 0}
+    assert connections == []
     assert not cache.exists()  # nothing written
 
 
@@ -321,7 +340,11 @@ def test_offline_from_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
 
 
 def test_unreachable_hub_fails_fast_without_retries(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+    connections: list,
+    hub_calls: dict[str, int],
 ) -> None:
     # Downloads allowed, but the Hub endpoint refuses connections (port 9, nothing listens):
     # one probe, no retry loop, the same single message.
@@ -329,7 +352,6 @@ def test_unreachable_hub_fails_fast_without_retries(
     monkeypatch.delenv("TRANSFORMERS_OFFLINE", raising=False)
     monkeypatch.setattr("huggingface_hub.constants.HF_HUB_OFFLINE", False)
     monkeypatch.setenv("HF_ENDPOINT", "http://127.0.0.1:9")
-    start = time.perf_counter()
     with (
         warnings.catch_warnings(record=True) as caught,
         caplog.at_level(logging.WARNING),
@@ -337,7 +359,9 @@ def test_unreachable_hub_fails_fast_without_retries(
     ):
         warnings.simplefilter("always")
         resolve_weights(ModelSpec("ViT-L-14", "openai"), cache_dir=tmp_path, offline=False)
-    assert time.perf_counter() - start < 5.0
+    # One metadata request, one refused connection, no download attempt.
+    assert hub_calls == {"get_hf_file_metadata": 1, "hf_hub_download": 0}
+    assert connections == [("127.0.0.1", 9)]
     assert caught == [] and caplog.records == []
     assert "timm/vit_large_patch14_clip_224.openai" in str(error.value)
 
@@ -377,7 +401,7 @@ def test_local_weights_file_loads_identically(tmp_path: Path, suffix: str) -> No
         save_file(state, path)
     else:
         torch.save(state, path)
-    reference = ClipGuidance.from_models([model], tokenizer)
+    reference = guidance_from_models([(model, tokenizer)])
     loaded = ClipGuidance([ModelSpec(TINY_MODEL_NAME, str(path))], offline=True)
     images = smooth_images(2, 64, seed=8)
     with torch.no_grad():

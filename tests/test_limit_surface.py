@@ -159,7 +159,7 @@ def test_uvs_follow_the_level_k_faces():
     mesh = uv_sphere(8, 5)
     surface = LimitSurface(mesh.faces, len(mesh.vertices), 2, uvs=mesh.uvs, uv_faces=mesh.uv_faces)
     assert surface.uv_faces.shape == surface.faces.shape
-    corner = surface.corner_uvs
+    corner = surface.uvs[surface.uv_faces]
     assert corner.shape == (len(surface.faces), 3, 2)
     # Each level-2 face's UVs lie inside its level-0 parent's UV triangle (linear refinement).
     parent = mesh.uvs[mesh.uv_faces][np.arange(len(surface.faces)) // 16]

@@ -3,21 +3,27 @@
 They load by name with no network, through ClipGuidance's ordinary open_clip path; on fresh
 renders of coloured primitives (a seed no training run used) they retrieve the right caption
 among all shape x colour captions; they are small, differ from each other, and their training
-script is deterministic.
+(clipmesh.training.offline_clip) is deterministic. Their vocabulary's grey is the renderer's
+untextured grey, and it is listed without importing torch.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from offline_trainer import load_trainer
 
 from clipmesh.geometry import primitives, validate_mesh
 from clipmesh.guidance import ClipGuidance, ModelSpec
-from clipmesh.guidance.shipped import MODELS_DIR, SHIPPED_MODELS, shipped_model_dir
+from clipmesh.guidance.shipped import COLOURS, MODELS_DIR, SHIPPED_MODELS, shipped_model_dir
+from clipmesh.render.renderer import UNTEXTURED_GREY
+from clipmesh.training.offline_clip import TrainingRun, retrieval_accuracy, train, train_and_save
 
 MAX_BYTES = 10 * 1024 * 1024
 # Training seeds are 1 and 2 (pool renders, batches) and their evaluation seeds 1001-1004:
@@ -26,25 +32,19 @@ MIN_ACCURACY = 0.9  # issue 7
 FRESH_SEED = 777
 
 
-@pytest.fixture(scope="module")
-def trainer():
-    return load_trainer()
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(autouse=True)
-def _one_thread(monkeypatch):
+def _offline(monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED_MODELS))
-def test_shipped_model_retrieves_captions_of_fresh_renders(trainer, name):
+def test_shipped_model_retrieves_captions_of_fresh_renders(name):
     guidance = ClipGuidance([ModelSpec(name, None)])
     assert guidance.input_sizes == [64]
-    accuracy = trainer.retrieval_accuracy(guidance, seed=FRESH_SEED, views_per_caption=4)
+    accuracy = retrieval_accuracy(guidance, seed=FRESH_SEED, views_per_caption=4)
     # The shipped models reach 0.94-0.97 on fresh seeds (docs/OFFLINE_MODEL.md).
     assert accuracy >= MIN_ACCURACY, (
         f"{name}: caption retrieval accuracy {accuracy:.3f} < {MIN_ACCURACY}"
@@ -62,6 +62,26 @@ def test_shipped_model_is_small_local_dir_folder(name):
 
 def test_unknown_name_is_not_shipped():
     assert shipped_model_dir("ViT-B-32") is None
+
+
+def test_gray_is_the_untextured_grey():
+    # The models learn "a gray <shape>" from the optimizer's untextured views.
+    assert COLOURS["gray"] == (UNTEXTURED_GREY,) * 3
+
+
+def test_shipped_models_are_listed_without_torch():
+    # What the Blender side may import: its Python need not have torch.
+    code = (
+        "import sys, clipmesh.guidance.shipped as s; "
+        "assert len(s.captions()) == 54; "
+        "print(sorted(m for m in ('torch', 'open_clip', 'scipy') if m in sys.modules))"
+    )
+    root = Path(__file__).resolve().parents[1]
+    result = subprocess.run(
+        [sys.executable, "-c", code], cwd=root, capture_output=True, text=True, timeout=120
+    )
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == "[]"
 
 
 def test_cli_name_resolves_like_a_local_dir():
@@ -93,20 +113,31 @@ def _digest(model: torch.nn.Module) -> str:
     return h.hexdigest()
 
 
-def test_training_is_deterministic(trainer):
+def test_training_is_deterministic():
     torch.use_deterministic_algorithms(True)
     try:
-        runs = [
-            trainer.train(seed=5, steps=2, views_per_shape=2, warmup=1, log_every=1)
-            for _ in range(2)
-        ]
-        other = trainer.train(seed=6, steps=2, views_per_shape=2, warmup=1, log_every=1)
+        runs = [train(seed=5, steps=2, views_per_shape=2, warmup=1, log_every=1) for _ in range(2)]
+        other = train(seed=6, steps=2, views_per_shape=2, warmup=1, log_every=1)
     finally:
         torch.use_deterministic_algorithms(False)
     (a, _, log_a), (b, _, log_b) = runs
     assert _digest(a) == _digest(b)
     assert [e["loss"] for e in log_a["steps"]] == [e["loss"] for e in log_b["steps"]]
     assert _digest(other[0]) != _digest(a)  # the seed matters: the check can fail
+
+
+def test_a_training_run_writes_a_loadable_model_folder(tmp_path):
+    threads = torch.get_num_threads()
+    run = TrainingRun("tiny-run", seed=3, steps=1, views_per_shape=1, threads=2, eval_views=0)
+    info = train_and_save(run, tmp_path)
+    folder = tmp_path / "tiny-run"
+    assert json.loads((folder / "training.json").read_text()) == info
+    assert info["name"] == "tiny-run" and info["threads"] == 2 and len(info["log"]) == 1
+    assert info["weights_bytes"] == (folder / "open_clip_model.safetensors").stat().st_size
+    # The process's torch settings are its own again.
+    assert torch.get_num_threads() == threads and not torch.are_deterministic_algorithms_enabled()
+    guidance = ClipGuidance([ModelSpec(f"local-dir:{folder}", None)], offline=True)
+    assert guidance.input_sizes == [64]
 
 
 @pytest.mark.parametrize("make", ["cube", "cylinder", "cone", "torus", "pyramid"])

@@ -9,7 +9,7 @@ import pytest
 import torch
 from devices import device_params
 from meshes import chamfer
-from small_runs import SMALL, small_sphere
+from small_runs import small_config, small_sphere
 from tiny_clip import make_tiny_guidance
 
 from clipmesh.geometry import grid, uv_sphere
@@ -30,11 +30,6 @@ from clipmesh.render import (
 from clipmesh.render.augment import gaussian_blur
 from clipmesh.render.camera import orbit_eye
 from clipmesh.scene import TRAINABLE, Scene, SceneObject, template_sphere
-
-
-@pytest.fixture(scope="module")
-def guidance():
-    return make_tiny_guidance(seed=0)
 
 
 def textured_plane() -> SceneObject:
@@ -63,10 +58,10 @@ def textured_plane() -> SceneObject:
 def test_every_trainable_combination_runs_and_moves_only_its_parts(guidance, trainable):
     start = small_sphere(trainable=trainable)
     before = generate(
-        Scene([start], "a red cube"), Config(**{**SMALL, "iterations": 0}), guidance=guidance
+        Scene([start], "a red cube"), small_config(iterations=0), guidance=guidance
     ).objects[0]
     result = generate(
-        Scene([small_sphere(trainable=trainable)], "a red cube"), Config(**SMALL), guidance=guidance
+        Scene([small_sphere(trainable=trainable)], "a red cube"), small_config(), guidance=guidance
     )
     after = result.objects[0]
     assert len(result.losses) == 4 and all(math.isfinite(x) for x in result.losses)
@@ -83,7 +78,7 @@ def test_every_trainable_combination_runs_and_moves_only_its_parts(guidance, tra
 def test_results_carry_the_maps_as_rendered(guidance):
     """The result's maps are the blurred ones the guidance saw (the paper's kernel 5, sigma
     3), not the raw parameters with their random start's texel noise."""
-    config = Config(**{**SMALL, "iterations": 0})
+    config = small_config(iterations=0)
     result = generate(Scene([small_sphere()], "a red cube"), config, guidance=guidance).objects[0]
     # The same start, built as generate builds it from the run's seed.
     state = ObjectState.build(small_sphere(), config, torch.device("cpu"), np.random.default_rng(0))
@@ -97,7 +92,7 @@ def test_results_carry_the_maps_as_rendered(guidance):
 def test_two_objects_with_a_frozen_textured_plane(guidance):
     plane = textured_plane()
     result = generate(
-        Scene([small_sphere(), plane], "a ball on a table"), Config(**SMALL), guidance=guidance
+        Scene([small_sphere(), plane], "a ball on a table"), small_config(), guidance=guidance
     )
     sphere_out, plane_out = result.objects
     # The frozen plane comes back as the user gave it, bit for bit.
@@ -111,7 +106,7 @@ def test_two_objects_with_a_frozen_textured_plane(guidance):
 
 def test_same_seed_same_result_and_another_seed_differs(guidance):
     runs = [
-        generate(Scene([small_sphere()], "a chair"), Config(**SMALL, seed=s), guidance=guidance)
+        generate(Scene([small_sphere()], "a chair"), small_config(seed=s), guidance=guidance)
         for s in (3, 3, 4)
     ]
     assert runs[0].losses == runs[1].losses
@@ -127,7 +122,7 @@ def test_resume_from_a_checkpoint_equals_the_uninterrupted_run(guidance, tmp_pat
     # the losses agree closely.
     if device != "cpu":
         guidance = make_tiny_guidance(seed=0, device=device)
-    config = Config(**{**SMALL, "iterations": 6, "device": device})
+    config = small_config(iterations=6, device=device)
     whole = generate(Scene([small_sphere()], "a lamp"), config, guidance=guidance)
     part = generate(
         Scene([small_sphere()], "a lamp"),
@@ -170,7 +165,7 @@ class FlakyGuidance:
 def test_a_non_finite_loss_restores_and_is_reported(guidance, caplog):
     caplog.set_level(logging.WARNING)
     result = generate(
-        Scene([small_sphere()], "a vase"), Config(**SMALL), guidance=FlakyGuidance(guidance, {3})
+        Scene([small_sphere()], "a vase"), small_config(), guidance=FlakyGuidance(guidance, {3})
     )
     assert result.iterations == 4 and all(math.isfinite(x) for x in result.losses)
     assert any("restored the last good state" in r.getMessage() for r in caplog.records)
@@ -202,7 +197,7 @@ class ExhaustedGuidance:
     ids=["cuda", "mps", "cpu", "numpy"],
 )
 def test_out_of_memory_stops_with_the_last_good_state_and_what_to_lower(guidance, error):
-    config = Config(**{**SMALL, "iterations": 6})
+    config = small_config(iterations=6)
     whole = generate(Scene([small_sphere()], "a vase"), config, guidance=guidance)
     with pytest.raises(OutOfMemory) as caught:
         generate(
@@ -229,7 +224,7 @@ def test_other_errors_pass_through_unchanged(guidance):
     with pytest.raises(RuntimeError, match=r"^a bug$"):
         generate(
             Scene([small_sphere()], "a vase"),
-            Config(**SMALL),
+            small_config(),
             guidance=ExhaustedGuidance(guidance, 2, RuntimeError("a bug")),
         )
 
@@ -238,7 +233,7 @@ def test_three_non_finite_steps_in_a_row_stop_with_the_last_good_state(guidance)
     with pytest.raises(NumericalError, match="numerically unstable") as caught:
         generate(
             Scene([small_sphere()], "a vase"),
-            Config(**SMALL),
+            small_config(),
             guidance=FlakyGuidance(guidance, {3, 4, 5}),
         )
     partial = caught.value.result
@@ -380,7 +375,7 @@ def test_optimization_moves_toward_its_objective():
 @pytest.mark.parametrize("switch", ["limit_surface", "backgrounds", "reposition", "high_res"])
 def test_each_ablation_switch_runs(guidance, switch):
     result = generate(
-        Scene([small_sphere()], "a cup"), Config(**SMALL, **{switch: False}), guidance=guidance
+        Scene([small_sphere()], "a cup"), small_config(**{switch: False}), guidance=guidance
     )
     assert all(math.isfinite(x) for x in result.losses)
     if switch == "limit_surface":  # the control mesh itself is rendered
@@ -399,7 +394,7 @@ def test_per_object_prompt_adds_views_scored_against_it_and_atlas_without_uvs(gu
     seen = []
     generate(
         Scene([small_sphere(), no_uvs], "two balls"),
-        Config(**SMALL),
+        small_config(),
         guidance=guidance,
         on_progress=lambda progress: seen.append(set(progress.parts)),
     )

@@ -6,30 +6,15 @@ import math
 import numpy as np
 import pytest
 import torch
-from tiny_clip import TINY_MODEL_NAME, make_tiny_clip
+from small_runs import small_config, small_sphere
+from tiny_clip import TINY_MODEL_NAME
 
-from clipmesh.geometry import uv_sphere
-from clipmesh.guidance import ClipGuidance, DiffusionPrior, PriorConfig, PriorTargets
-from clipmesh.optim import Config
+from clipmesh.guidance import DiffusionPrior, PriorConfig, PriorTargets
 from clipmesh.optim.loop import generate
-from clipmesh.scene import Scene, SceneObject
+from clipmesh.scene import Scene
 
-SMALL = dict(
-    iterations=2,
-    batch=2,
-    render_res=32,
-    texture_res=16,
-    progress_every=1,
-    checkpoint_every=0,
-    device="cpu",
-    laplacian_start=1.0,
-)
-
-
-@pytest.fixture(scope="module")
-def guidance():
-    model, tokenizer = make_tiny_clip(seed=0)
-    return ClipGuidance.from_models([model], tokenizer, names=[TINY_MODEL_NAME])
+#: A small run (tests/small_runs.py) of two iterations, reporting each, without checkpoints.
+PRIOR_RUN = dict(iterations=2, progress_every=1, checkpoint_every=0)
 
 
 @pytest.fixture(scope="module")
@@ -38,15 +23,10 @@ def prior():
     return DiffusionPrior(PriorConfig(dim=32, depth=1, heads=2, dim_head=16, timesteps=20)).eval()
 
 
-def sphere():
-    mesh = uv_sphere(10, 6)
-    return SceneObject("sphere", mesh.vertices, mesh.faces, mesh.uvs, mesh.uv_faces)
-
-
 def run(guidance, prior_hook, **changes):
     return generate(
-        Scene([sphere()], "a teapot"),
-        Config(**{**SMALL, **changes}),
+        Scene([small_sphere()], "a teapot"),
+        small_config(**{**PRIOR_RUN, **changes}),
         guidance=guidance,
         prior=prior_hook,
     )
@@ -100,8 +80,10 @@ def test_a_prior_checkpoint_in_the_config_adds_the_prior_loss(
     torch.save({"model": prior.state_dict()}, path)
     seen = []
     generate(
-        Scene([sphere()], "a teapot"),
-        Config(**SMALL, prior_checkpoint=str(path), prior_model=TINY_MODEL_NAME, prior_steps=4),
+        Scene([small_sphere()], "a teapot"),
+        small_config(
+            **PRIOR_RUN, prior_checkpoint=str(path), prior_model=TINY_MODEL_NAME, prior_steps=4
+        ),
         guidance=guidance,
         on_progress=lambda progress: seen.append(set(progress.parts)),
     )

@@ -1,4 +1,4 @@
-"""Training a diffusion prior (``python -m clipmesh.prior train``) on synthetic conditional pairs.
+"""Training a diffusion prior (``python -m clipmesh.training prior``) on synthetic pairs.
 
 The pairs: text embeddings t ~ normalize(N(0, I_d)), image embeddings
 normalize(tanh(A t) + 0.05 noise) for a fixed random A, i.e. a fixed nonlinear function of the
@@ -22,8 +22,8 @@ import torch
 
 from clipmesh.guidance.prior import DiffusionPrior
 from clipmesh.optim.checkpoint import load_checkpoint
-from clipmesh.prior import CHECKPOINT_FILE, EmbeddingPairs, validation_cosine
-from clipmesh.prior.__main__ import main
+from clipmesh.training.__main__ import main
+from clipmesh.training.prior import CHECKPOINT_FILE, EmbeddingPairs, validation_cosine
 
 D = 32
 ROWS = 6000
@@ -31,14 +31,7 @@ EVAL = 64  # held-out texts sampled by the full ancestral sampler (its cost: T n
 SMALL = ["--depth", "2", "--heads", "4", "--dim-head", "16"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """One intra-op thread: these tiny matrices gain nothing from more, and on shared cores
-    spinning worker threads made the same run some 30x slower."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _pairs(folder: Path, rows: int = ROWS, d: int = D, seed: int = 0) -> tuple[Path, Path]:
@@ -59,7 +52,7 @@ def _pairs(folder: Path, rows: int = ROWS, d: int = D, seed: int = 0) -> tuple[P
 def _train_args(text: Path, image: Path, out: Path, *extra: str) -> list[str]:
     return [
         "-q",
-        "train",
+        "prior",
         "--text-emb",
         str(text),
         "--image-emb",

@@ -4,11 +4,9 @@ iteration's budget of them, held on the CPU (on a GPU each one is a wait)."""
 from __future__ import annotations
 
 import torch
-from small_runs import SMALL
-from tiny_clip import make_tiny_guidance
+from small_runs import small_config
 
 from clipmesh.device_check.sync_points import count
-from clipmesh.optim import Config
 from clipmesh.optim.loop import generate
 from clipmesh.scene import Scene, template_sphere
 
@@ -42,12 +40,11 @@ def test_only_the_named_devices_tensors_count():
     assert count(run, device_type="cuda").total == 0 and count(run).total == 1
 
 
-def test_an_optimizer_iteration_waits_on_the_host_at_most_24_times():
+def test_an_optimizer_iteration_waits_on_the_host_at_most_24_times(guidance):
     # 66 before the renderer kept its masks uncompacted (antialias, depth peeling), the loop
     # read the loss once and the topology-only sorts moved out of the loop (docs/BENCHMARKS.md).
-    config = Config(**{**SMALL, "iterations": 4, "progress_every": 1, "checkpoint_every": 0})
+    config = small_config(iterations=4, progress_every=1, checkpoint_every=0)
     config.texture_filter = "linear-mipmap-linear"
-    guidance = make_tiny_guidance(seed=0)
     scene = Scene([template_sphere()], "a chair")
     points = count(
         lambda mark: generate(scene, config, guidance=guidance, on_progress=lambda p: mark())

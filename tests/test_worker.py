@@ -26,26 +26,22 @@ from clipmesh.optim.loop import NumericalError, OutOfMemory, generate
 from clipmesh.protocol import (
     WORKER_TO_BLENDER,
     Message,
+    ProtocolError,
     encode,
     iter_messages,
     read_message,
     write_message,
 )
-from clipmesh.scene import Scene, template_sphere
+from clipmesh.scene import Scene, SceneObject, plain_color, template_sphere
 from clipmesh.worker.messages import (
-    ObjectSpec,
-    Preview,
     StartRequest,
-    decode_state,
+    Streaming,
+    decode_start,
     decode_topology,
+    decode_update,
     encode_start,
 )
-from clipmesh.worker.run import (
-    Worker,
-    area_downsample,
-    config_from_request,
-    scene_from_request,
-)
+from clipmesh.worker.run import Worker, area_downsample, config_from_request
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -53,7 +49,7 @@ ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 #: The sphere's placement in the world: scale 2, then a translation.
 MATRIX = np.diag([2.0, 2.0, 2.0, 1.0])
 MATRIX[:3, 3] = (1.0, -2.0, 0.5)
-PREVIEW = Preview(every=2, maps_every=2, maps_res=8)
+STREAMING = Streaming(every=2, maps_every=2, maps_res=8)
 TINY = dict(iterations=6, batch=2, render_res=32, texture_res=16, device="cpu")
 
 
@@ -62,25 +58,25 @@ def tiny_model(tmp_path_factory) -> str:
     return write_tiny_model_dir(tmp_path_factory.mktemp("tiny-clip"))
 
 
-def sphere_spec() -> ObjectSpec:
+def sphere_object() -> SceneObject:
     mesh = uv_sphere()
-    world = mesh.vertices @ MATRIX[:3, :3].T + MATRIX[:3, 3]
-    return ObjectSpec("Sphere.001", world, mesh.faces, MATRIX, uvs=mesh.uvs, uv_faces=mesh.uv_faces)
+    return SceneObject(
+        "Sphere.001", mesh.vertices, mesh.faces, mesh.uvs, mesh.uv_faces, transform=MATRIX
+    )
 
 
-def plane_spec() -> ObjectSpec:
-    """Frozen context below the sphere: one colour, no UVs."""
+def plane_object() -> SceneObject:
+    """Frozen context below the sphere: one colour, no UVs of its own."""
     plane = grid(2, 2, size=8.0)
-    return ObjectSpec(
-        "Ground", plane.vertices - (0, 0, 2.5), plane.faces, np.eye(4), trainable=(),
-        color=(0.2, 0.6, 0.3, 1.0),
-    )  # fmt: skip
+    albedo, uvs, uv_faces = plain_color((0.2, 0.6, 0.3, 1.0), len(plane.faces), None, None)
+    vertices = plane.vertices - (0, 0, 2.5)
+    return SceneObject("Ground", vertices, plane.faces, uvs, uv_faces, albedo, trainable=())
 
 
 def request(model: str, objects=None, **config) -> StartRequest:
     config = {**TINY, "clip_models": [[model, None]], **config}
-    objects = objects if objects is not None else [sphere_spec(), plane_spec()]
-    return StartRequest("a red apple", objects, "draft", config, PREVIEW)
+    objects = objects if objects is not None else [sphere_object(), plane_object()]
+    return StartRequest("a red apple", objects, "draft", config, STREAMING)
 
 
 class Child:
@@ -169,9 +165,9 @@ def full_run(tiny_model, tmp_path_factory):
 def reference(tiny_model):
     """Snapshots at each progress call and the result of the same run in this process, the
     sphere given in object space (the template itself) with the transform."""
-    sphere = template_sphere("Sphere.001", kind="uv_sphere")  # sphere_spec()'s mesh
+    sphere = template_sphere("Sphere.001", kind="uv_sphere")  # sphere_object()'s mesh
     sphere.transform = MATRIX
-    ground = scene_from_request(request(tiny_model)).objects[1]
+    ground = plane_object()
     config = preset("draft", **TINY, clip_models=[[tiny_model, None]], progress_every=2)
     snapshots = {}
 
@@ -218,7 +214,7 @@ def test_topology_and_updates_hold_only_the_optimized_object(full_run, reference
     assert np.array_equal(faces, ref.faces) and np.array_equal(uv_faces, ref.uv_faces)
     assert np.allclose(uvs, ref.uvs, atol=1e-6)
     for update in (m for m in messages if m.type in ("update", "done")):
-        states = decode_state(update, 2)
+        states = decode_update(update, 2)
         assert [s.index for s in states] == [0]
         assert len(states[0].vertices) == faces.max() + 1
 
@@ -228,10 +224,10 @@ def test_vertices_come_back_in_object_space(full_run, reference):
     snapshots, result = reference
     updates = [m for m in messages if m.type == "update"]
     for update in updates:
-        (state,) = decode_state(update, 2)
+        (state,) = decode_update(update, 2)
         expected = snapshots[update.fields["iteration"]][0].vertices
         assert np.allclose(state.vertices, expected, atol=1e-4)
-    (final,) = decode_state(messages[-1], 2)
+    (final,) = decode_update(messages[-1], 2)
     assert np.allclose(final.vertices, result.objects[0].vertices, atol=1e-4)
     # Near the template's unit sphere at the origin, not the world's radius-2 one at (1,-2,.5).
     radii = np.linalg.norm(final.vertices, axis=1)
@@ -251,16 +247,16 @@ def test_maps_follow_maps_every_and_maps_res_bottom_row_first(full_run, referenc
     _, messages, _, _ = full_run
     snapshots, result = reference
     updates = [m for m in messages if m.type == "update"]
-    has_maps = [decode_state(m, 2)[0].albedo is not None for m in updates]
+    has_maps = [decode_update(m, 2)[0].albedo is not None for m in updates]
     assert has_maps == [True, False, True]  # the first update, then every 2nd
     for update in (updates[0], updates[2]):
-        (state,) = decode_state(update, 2)
+        (state,) = decode_update(update, 2)
         ref = snapshots[update.fields["iteration"]][0]
         assert state.albedo.shape == state.normal.shape == (8, 8, 4)
         assert np.allclose(state.albedo, mean_of_2x2_blocks(ref.albedo)[::-1], atol=1e-5)
         normal = with_alpha(mean_of_2x2_blocks(ref.normal_map))[::-1]
         assert np.allclose(state.normal, normal, atol=1e-5)
-    (done,) = decode_state(messages[-1], 2)
+    (done,) = decode_update(messages[-1], 2)
     final = result.objects[0]
     assert done.albedo.shape == done.normal.shape == (16, 16, 4)  # texture_res, full size
     assert np.allclose(done.albedo, final.albedo[::-1], atol=1e-5)
@@ -282,7 +278,7 @@ def test_stop_ends_the_run_with_done(tiny_model, tmp_path):
     done = messages[-1]
     assert done.type == "done" and done.fields["stopped"] is True
     assert done.fields["iterations"] < 20
-    (state,) = decode_state(done, 2)
+    (state,) = decode_update(done, 2)
     assert state.albedo.shape == (16, 16, 4)
     logs = [m.fields["message"] for m in messages if m.type == "log"]
     assert any("stopped at iteration" in line for line in logs)
@@ -325,36 +321,69 @@ def test_a_malformed_frame_during_the_run_is_an_input_error(tiny_model, tmp_path
     assert "not valid JSON" in last.fields["message"]
 
 
-def non_manifold() -> ObjectSpec:
-    vertices = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], float)
-    faces = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]])
-    return ObjectSpec("Bad Mesh.002", vertices, faces, np.eye(4))
+def start_message(**changes) -> tuple[dict, dict]:
+    """The (fields, arrays) of a good start message for the sphere and the ground, then
+    ``changes``: ``"objects.0.transform"``-style paths into the fields, ``"0.faces"``-style
+    array names; what a hostile or broken client could send, past Blender's own checks."""
+    fields, arrays = encode_start(request("unused"))
+    for key, value in changes.items():
+        if key in arrays or key.split(".")[0].isdigit():
+            arrays[key] = value
+            continue
+        *path, last = key.split(".")
+        target = fields
+        for part in path:
+            target = target[int(part)] if part.isdigit() else target[part]
+        target[last] = value
+    return fields, arrays
 
 
-def flattened_sphere() -> ObjectSpec:
-    spec = sphere_spec()
-    spec.name, spec.matrix_world = "Flat Sphere", np.diag([1.0, 1.0, 0.0, 1.0])
-    return spec
+FIN_VERTICES = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], float)
+FIN_FACES = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4]], np.int32)
+GROUND_FACES = len(plane_object().faces)
 
 
 @pytest.mark.parametrize(
-    ("objects", "config", "expected"),
+    ("changes", "expected"),
     [
-        ([sphere_spec(), non_manifold()], {}, ["'Bad Mesh.002'", "shared by 3 faces"]),
-        ([flattened_sphere()], {}, ["'Flat Sphere'", "singular"]),
-        (None, {"iterationz": 3}, ["unknown config keys", "iterationz"]),
-        (None, {"batch": 0}, ["batch must be at least 1"]),
+        (
+            {"1.vertices": FIN_VERTICES, "1.faces": FIN_FACES, "1.uv_faces": FIN_FACES * 0},
+            ["'Ground'", "shared by 3 faces"],
+        ),
+        ({"objects.0.transform": np.diag([1.0, 1.0, 0, 1]).tolist()}, ["'Sphere.001'", "singular"]),
+        ({"objects.0.trainable": ["vertices", "colour"]}, ["'Sphere.001'", "unknown trainable"]),
+        ({"objects.1.level": -1}, ["'Ground'", "level"]),
+        ({"1.uv_faces": np.full((GROUND_FACES, 3), 7, np.int32)}, ["'Ground'", "UV indices"]),
+        ({"config.iterationz": 3}, ["unknown config keys", "iterationz"]),
+        ({"config.batch": 0}, ["batch must be at least 1"]),
+        ({"streaming.every": 0}, ["streaming.every must be a positive integer"]),
+        ({"objects.0.name": "Ground"}, ["names must be unique"]),
+        ({"objects.0.trainable": []}, ["every object is frozen"]),
     ],
-)
-def test_bad_input_is_an_input_error_naming_the_culprit(tmp_path, objects, config, expected):
+    ids=[
+        "non-manifold", "zero-scale", "unknown-part", "negative-level", "uv-range",
+        "config-key", "config-value", "streaming", "duplicate-names", "all-frozen",
+    ],
+)  # fmt: skip
+def test_bad_input_is_an_input_error_naming_the_culprit(tmp_path, changes, expected):
     child = Child(tmp_path)
-    child.start(request("unused", objects, **config))
+    child.send("start", *start_message(**changes))
     messages = frames(child.rest())
     assert child.wait() == 2
     assert [m.type for m in messages] == ["error"]
     assert messages[0].fields["kind"] == "input"
     for text in expected:
         assert text in messages[0].fields["message"]
+
+
+def test_a_start_message_lacking_a_field_is_a_protocol_error():
+    """No field has a default on the wire: a client that leaves ``trainable`` out must not
+    get a frozen object on one side and a trained one on the other."""
+    for key in ("trainable", "transform", "name", "level", "prompt"):
+        fields, arrays = start_message()
+        del fields["objects"][0][key]
+        with pytest.raises(ProtocolError, match=f"object 0 lacks '{key}'"):
+            decode_start(Message("start", fields, arrays))
 
 
 def start_frame() -> bytes:
@@ -433,38 +462,49 @@ def test_area_downsample_matches_supersampled_block_means():
     assert area_downsample(square, 16) is square
 
 
-def test_scene_from_request_local_vertices_and_fixed_maps():
-    image = np.random.default_rng(2).random((4, 6, 4))
+def test_a_start_message_carries_the_scene_objects_exactly():
+    """What Blender builds is what the worker gets: local vertices bit for bit, the transform,
+    the trainable set, UVs and maps (float32 on the wire, as Blender stores them), prompt and
+    level."""
+    image = np.random.default_rng(2).random((4, 6, 4)).astype(np.float32)
     plane = grid(2, 2)
-    with_uvs = ObjectSpec(
-        "Mapped", plane.vertices, plane.faces, np.eye(4), trainable=(), uvs=plane.uvs,
-        uv_faces=plane.uv_faces, albedo=image,
+    mapped = SceneObject(
+        "Mapped", plane.vertices, plane.faces, plane.uvs, plane.uv_faces, image, trainable=(),
+        prompt="a floor", level=2,
     )  # fmt: skip
-    without_uvs = ObjectSpec(
-        "Unmapped", plane.vertices, plane.faces, np.eye(4), trainable=(), albedo=image,
-        color=(0.1, 0.2, 0.3, 1.0),
-    )  # fmt: skip
-    image_only = ObjectSpec("Image only", plane.vertices, plane.faces, np.eye(4), (), albedo=image)
-    req = StartRequest("x", [sphere_spec(), with_uvs, without_uvs, image_only, plane_spec()])
-    sphere, mapped, unmapped, image_only, ground = scene_from_request(req).objects
-    assert np.allclose(sphere.vertices, uv_sphere().vertices)
-    assert np.allclose(sphere.world_vertices(), sphere_spec().vertices)
-    assert sphere.trainable == {"vertices", "texture", "normal_map"} and sphere.albedo is None
-    assert np.array_equal(mapped.albedo, image) and np.array_equal(mapped.uvs, plane.uvs)
-    assert np.allclose(unmapped.albedo, [0.1, 0.2, 0.3, 1.0]) and unmapped.frozen
-    assert np.allclose(image_only.albedo, image.reshape(-1, 4).mean(axis=0))
-    assert np.allclose(ground.albedo, [0.2, 0.6, 0.3, 1.0]) and ground.albedo.shape[:2] == (4, 4)
+    shape_only = sphere_object()
+    shape_only.trainable = frozenset({"vertices"})
+    sent = StartRequest("x", [sphere_object(), mapped, shape_only, plane_object()])
+    received = decode_start(Message("start", *encode_start(sent)))
+    assert received.streaming == sent.streaming and received.prompt == "x"
+    for a, b in zip(sent.objects, received.objects, strict=True):
+        assert (a.name, a.trainable, a.prompt, a.level) == (b.name, b.trainable, b.prompt, b.level)
+        assert np.array_equal(a.vertices, b.vertices) and b.vertices.dtype == np.float64
+        assert np.array_equal(a.faces, b.faces) and np.array_equal(a.transform, b.transform)
+        assert np.array_equal(a.uvs.astype(np.float32), b.uvs)
+        assert np.array_equal(a.uv_faces, b.uv_faces)
+        for what in ("albedo", "normal_map"):
+            x, y = getattr(a, what), getattr(b, what)
+            assert (x is None and y is None) or np.array_equal(x.astype(np.float32), y)
 
 
-def test_config_from_request_applies_preset_overrides_and_preview():
+def test_plain_color_keeps_the_objects_uvs_or_gives_it_one_point():
+    plane = grid(2, 2)
+    albedo, uvs, uv_faces = plain_color((0.1, 0.2, 0.3, 1.0), 2, plane.uvs, plane.uv_faces)
+    assert albedo.shape == (4, 4, 4) and np.allclose(albedo, [0.1, 0.2, 0.3, 1.0])
+    assert uvs is plane.uvs and uv_faces is plane.uv_faces
+    _, uvs, uv_faces = plain_color((0.1, 0.2, 0.3, 1.0), 2, None, None)
+    assert np.array_equal(uvs, [[0.5, 0.5]]) and np.array_equal(uv_faces, np.zeros((2, 3)))
+
+
+def test_config_from_request_applies_preset_overrides_and_streaming():
     req = request("m", iterations=9)
     config = config_from_request(req)
     assert (config.iterations, config.batch, config.progress_every) == (9, 2, 2)
     assert config.clip_models == (("m", None),)
     assert config.lr_decay == preset("draft").lr_decay
-    req.preview = Preview(every=0)
-    with pytest.raises(ValueError, match=r"preview\.every"):
-        config_from_request(req)
+    with pytest.raises(ValueError, match=r"streaming\.every"):
+        Streaming(every=0)
 
 
 def run_in_process(req: StartRequest) -> tuple[int, list[Message]]:
@@ -494,7 +534,7 @@ def test_a_failure_with_a_result_sends_the_last_good_state_then_error(
     code, messages = run_in_process(request(tiny_model))
     assert code == 1
     assert [m.type for m in messages] == ["topology", "update", "error"]
-    (state,) = decode_state(messages[1], 2)
+    (state,) = decode_update(messages[1], 2)
     assert np.allclose(state.vertices, result.objects[0].vertices, atol=1e-6)
     assert np.allclose(state.albedo, result.objects[0].albedo[::-1], atol=1e-6)  # full size
     error = messages[2].fields
@@ -522,7 +562,7 @@ def test_the_worker_runs_on_an_accelerator(tiny_model, device):
     kinds = [m.type for m in messages if m.type != "log"]
     assert kinds == ["topology", "update", "progress", "done"]
     assert messages[-1].fields["stopped"] is True
-    (state,) = decode_state(messages[1], 2)
+    (state,) = decode_update(messages[1], 2)
     assert np.isfinite(state.vertices).all() and np.isfinite(state.albedo).all()
 
 

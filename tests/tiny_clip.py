@@ -3,8 +3,9 @@
 ``make_tiny_clip(seed)`` gives a real open_clip ``CLIP`` (ViT image tower, transformer text
 tower, open_clip's own tokenizer) with 32-d embeddings and 32^2 inputs: a forward pass takes
 milliseconds on a CPU. ``make_tiny_guidance(seed)`` wraps it (or an ensemble of several seeds)
-in ``ClipGuidance``. The architecture is registered with open_clip under ``TINY_MODEL_NAME``,
-so ``ModelSpec(TINY_MODEL_NAME, pretrained=path)`` loads it like any other model.
+in ``ClipGuidance`` (``guidance_from_models`` wraps any built models). The architecture is
+registered with open_clip under ``TINY_MODEL_NAME``, so ``ModelSpec(TINY_MODEL_NAME,
+pretrained=path)`` loads it like any other model.
 ``write_tiny_model_dir(folder)`` saves one as an open_clip ``local-dir:`` folder (config +
 safetensors), which another process (the worker) loads by name with no test code:
 ``python tests/tiny_clip.py FOLDER [SEED]`` does it from the command line.
@@ -66,12 +67,27 @@ def make_tiny_clip(seed: int = 0) -> tuple[nn.Module, Tokenizer]:
     return model.eval(), tiny_tokenizer()
 
 
+def guidance_from_models(
+    built: Sequence[tuple[nn.Module, Tokenizer]],
+    *,
+    device: str = "cpu",
+    names: Sequence[str | None] | None = None,
+) -> ClipGuidance:
+    """``ClipGuidance`` over already-built open_clip (model, tokenizer) pairs, with each model's
+    input size, mean and std from its own preprocessing config (as ``create_model`` set it)."""
+    entries = []
+    for model, tokenizer in built:
+        pp = open_clip.get_model_preprocess_cfg(model)
+        entries.append((model, tokenizer, pp["size"], tuple(pp["mean"]), tuple(pp["std"])))
+    return ClipGuidance(models=entries, device=device, names=names)
+
+
 def make_tiny_guidance(seed: int | Sequence[int] = 0, device: str = "cpu") -> ClipGuidance:
-    """``ClipGuidance`` over tiny models: one per seed (a sequence of seeds: an ensemble)."""
+    """``ClipGuidance`` over tiny models: one per seed (a sequence of seeds: an ensemble), each
+    named ``TINY_MODEL_NAME`` (what a diffusion prior for them is matched against)."""
     seeds = [seed] if isinstance(seed, int) else list(seed)
-    built = [make_tiny_clip(s) for s in seeds]
-    return ClipGuidance.from_models(
-        [model for model, _ in built], [tokenizer for _, tokenizer in built], device=device
+    return guidance_from_models(
+        [make_tiny_clip(s) for s in seeds], device=device, names=[TINY_MODEL_NAME] * len(seeds)
     )
 
 

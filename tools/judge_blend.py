@@ -13,7 +13,6 @@ part of the extension: it needs bpy and torch in one interpreter (the project's 
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import sys
 from pathlib import Path
 
@@ -22,6 +21,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import extension_loader  # noqa: E402
 
 from clipmesh.eval.judges import CaptionJudge  # noqa: E402
 from clipmesh.geometry import vertex_normals  # noqa: E402
@@ -31,12 +33,7 @@ from clipmesh.scene import Scene, SceneObject  # noqa: E402
 
 def load_extension():
     """The repository's extension package, registered (its property groups are needed)."""
-    spec = importlib.util.spec_from_file_location(
-        "clipmesh_judge", ROOT / "__init__.py", submodule_search_locations=[str(ROOT)]
-    )
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["clipmesh_judge"] = module
-    spec.loader.exec_module(module)
+    module = extension_loader.load_extension(ROOT, "clipmesh_judge")
     module.register()
     return module
 
@@ -54,18 +51,17 @@ def optimized_objects(extension) -> list[tuple[SceneObject, ObjectResult]]:
         if not isinstance(albedo, np.ndarray) or arrays.uvs is None:
             raise SystemExit(f"{obj.name!r} has no base-colour image with UVs to judge")
         flat = np.broadcast_to(np.array([0.5, 0.5, 1.0]), (*albedo.shape[:2], 3))
-        scene_object = SceneObject(
-            obj.name, arrays.vertices, arrays.triangles, arrays.uvs, arrays.uv_faces
-        )
-        normals = vertex_normals(arrays.vertices, arrays.triangles)
+        world = arrays.world_vertices()
+        scene_object = SceneObject(obj.name, world, arrays.triangles, arrays.uvs, arrays.uv_faces)
+        normals = vertex_normals(world, arrays.triangles)
         result = ObjectResult(
             obj.name,
-            arrays.vertices,
+            world,
             normals,
             arrays.triangles,
             arrays.uvs,
             arrays.uv_faces,
-            arrays.vertices,
+            world,
             np.asarray(albedo, dtype=np.float64),
             flat,
         )

@@ -43,11 +43,6 @@ def main(argv: list[str] | None = None) -> int:
     prior.add_argument("--json", action="store_true", help="print one JSON object")
     prior.add_argument("--ddim-steps", type=int, default=50)
     prior.add_argument("--device", default="cpu")
-    apply = sub.add_parser("blender-apply", help="applying one worker update in Blender (bpy)")
-    apply.add_argument("--json", action="store_true", help="print one JSON object")
-    apply.add_argument("--vertices", type=int, default=40000)
-    apply.add_argument("--map-res", type=int, default=1024, help="albedo and normal map size")
-    apply.add_argument("--repeats", type=int, default=20)
     quality = sub.add_parser(
         "quality", help="end-to-end generation judged on 12 shape-and-colour prompts (slow)"
     )
@@ -82,18 +77,6 @@ def main(argv: list[str] | None = None) -> int:
                 f"caption {result['caption_right']}/{n}, shape {result['shape_right']}/{n}, "
                 f"colour {result['colour_right']}/{n} in {result['seconds']:.0f} s\n"
             )
-        return 0
-
-    if args.name == "blender-apply":
-        from . import blender_apply
-
-        try:
-            result = blender_apply.run(args.vertices, args.map_res, args.repeats)
-        except blender_apply.BpyMissingError as error:
-            sys.stderr.write(f"error: {error}\n")
-            return 2
-        json.dump(result, sys.stdout)
-        sys.stdout.write("\n")
         return 0
 
     if args.name == "prior":

@@ -31,7 +31,7 @@ from ..eval.judges import (
     end_to_end_settings,
     shape_distances,
 )
-from ..guidance.offline_vocabulary import caption, parse_caption
+from ..guidance.shipped import caption, parse_caption
 
 __all__ = ["PROMPTS", "run"]
 

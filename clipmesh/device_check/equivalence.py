@@ -75,9 +75,6 @@ __all__ = [
     "shipped_guidance",
 ]
 
-#: Unit roundoff of float32 (2^-24): the relative error of one rounded float32 operation.
-FLOAT32_UNIT = 2.0**-24
-
 # --- Tolerances. Every row passes when error <= its tolerance. Unless a row says otherwise,
 # error = max |candidate - reference| / max |reference| over the whole tensor (relative to the
 # reference's scale), computed in float64. "Measured" is the CPU float32 candidate against the

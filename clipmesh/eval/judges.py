@@ -1,6 +1,6 @@
 """The end-to-end check of issue 7: its generation settings and its two judges.
 
-Does a prompt of the offline vocabulary (``clipmesh.guidance.offline_vocabulary``: six
+Does a prompt of the offline vocabulary (``clipmesh.guidance.shipped``: six
 shapes in nine colours, "a red cube") really become that object? From the paper's template
 sphere, ``generate`` runs with the shipped ``offline-shapes`` model guiding
 (``end_to_end_run``, settings ``END_TO_END_SETTINGS``); two independent judges then look at
@@ -41,7 +41,7 @@ from collections.abc import Iterator, Sequence
 import numpy as np
 import torch
 
-from ..guidance.offline_vocabulary import SHAPES, captions
+from ..guidance.shipped import SHAPES, captions
 from .score import held_out_views
 
 __all__ = [

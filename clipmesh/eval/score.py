@@ -234,6 +234,92 @@ def score(
         ablation) the R-precision per model in [0, 1], the paper's figure where it has one
         (in %), and per shape its mean credit and the rank of its caption per view.
     """
+    root = Path(root)
+    shapes = find_shapes(root)
+    if not shapes:
+        raise ValueError(f"{root}: no finished shapes ({MARKER}) found")
+    candidates = _candidates(root, shapes, captions)
+    views = _HeldOut(azimuths, elevation_deg, fov_deg, distance, resolution)
+    embedded = _embed(shapes, candidates, models, views, device)
+    index = {caption: i for i, caption in enumerate(candidates)}
+    rows = [
+        _score_row(row, shapes, index, embedded, models, root, azimuths)
+        for row in _row_order(shapes)
+    ]
+    return {
+        "version": 1,
+        "captions": len(candidates),
+        "views": views.as_dict(),
+        "models": list(models),
+        "rows": rows,
+    }
+
+
+def _candidates(
+    root: Path, shapes: Sequence[FinishedShape], captions: Sequence[str] | None
+) -> list[str]:
+    """The candidate captions (default ``root/captions.txt``, else the shipped ones); raises
+    ``ValueError`` if a shape's own caption is not among them."""
+    if captions is None:
+        file = root / CAPTIONS_FILE
+        captions = read_captions(file if file.is_file() else None)
+    candidates = list(captions)
+    known = set(candidates)
+    missing = sorted({s.caption for s in shapes if s.caption not in known})
+    if missing:
+        raise ValueError(f"captions of shapes under {root} are not candidates: {missing[:3]}")
+    return candidates
+
+
+@dataclass(frozen=True)
+class _HeldOut:
+    """The held-out views every shape is rendered from (``held_out_views``), and their size."""
+
+    azimuths: int
+    elevation_deg: float
+    fov_deg: float
+    distance: float
+    resolution: int
+
+    def cameras(self, shape: FinishedShape):
+        """The views framed on the shape's training frame (its marker's centre and radius)."""
+        return held_out_views(
+            shape.marker.get("centre", (0.0, 0.0, 0.0)),
+            float(shape.marker.get("radius", 1.0)),
+            self.azimuths,
+            self.elevation_deg,
+            self.fov_deg,
+            self.distance,
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "elevation_deg": self.elevation_deg,
+            "azimuths_deg": [360.0 * i / self.azimuths for i in range(self.azimuths)],
+            "fov_deg": self.fov_deg,
+            "distance_radii": self.distance,
+            "resolution": self.resolution,
+            "background": "white",
+        }
+
+
+@dataclass(frozen=True)
+class _Embedded:
+    """What each evaluation model (index k) saw: ``text[k]`` [C,D] the candidates' embeddings,
+    ``images[k][i]`` [A,D] those of shape i's held-out renders, one row per azimuth."""
+
+    text: list[np.ndarray]
+    images: list[list[np.ndarray]]
+
+
+def _embed(
+    shapes: Sequence[FinishedShape],
+    candidates: Sequence[str],
+    models: Sequence[str],
+    views: _HeldOut,
+    device: str,
+) -> _Embedded:
+    """Load each evaluation model, embed the candidates, and render and embed every shape."""
     import torch
     from tqdm import tqdm
 
@@ -241,90 +327,71 @@ def score(
     from ..optim.loop import pick_device
     from ..optim.preview import render_result
 
-    root = Path(root)
-    shapes = find_shapes(root)
-    if not shapes:
-        raise ValueError(f"{root}: no finished shapes ({MARKER}) found")
-    if captions is None:
-        file = root / CAPTIONS_FILE
-        captions = read_captions(file if file.is_file() else None)
-    captions = list(captions)
-    index = {caption: i for i, caption in enumerate(captions)}
-    missing = sorted({s.caption for s in shapes if s.caption not in index})
-    if missing:
-        raise ValueError(f"captions of shapes under {root} are not candidates: {missing[:3]}")
-
     torch_device = pick_device(device)
-    members = []
-    for spec in models:
-        name, tag = parse_clip_spec(spec)
-        members.append(ClipGuidance([ModelSpec(name, tag)], device=torch_device))
-    text = [g.encode_text(captions)[0].cpu().numpy() for g in members]  # per model [C,D]
-
-    embeddings: list[list[np.ndarray]] = [[] for _ in members]  # per model, per shape [A,D]
+    members = [
+        ClipGuidance([ModelSpec(*parse_clip_spec(spec))], device=torch_device) for spec in models
+    ]
+    text = [g.encode_text(list(candidates))[0].cpu().numpy() for g in members]
+    images: list[list[np.ndarray]] = [[] for _ in members]
     for shape in tqdm(shapes, desc="scoring", unit="shape"):
         scene, objects = load_shape(shape)
-        cameras = held_out_views(
-            shape.marker.get("centre", (0.0, 0.0, 0.0)),
-            float(shape.marker.get("radius", 1.0)),
-            azimuths,
-            elevation_deg,
-            fov_deg,
-            distance,
+        rendered = render_result(
+            scene, objects, views.cameras(shape), res=views.resolution, background=1.0
         )
-        images = render_result(scene, objects, cameras, res=resolution, background=1.0)
         with torch.no_grad():
             for k, guidance in enumerate(members):
-                embedded = guidance.encode_images(images.to(torch_device))[0]
-                embeddings[k].append(embedded.cpu().numpy())
+                embedded = guidance.encode_images(rendered.to(torch_device))[0]
+                images[k].append(embedded.cpu().numpy())
+    return _Embedded(text, images)
 
+
+def _row_order(shapes: Sequence[FinishedShape]) -> list[str | None]:
+    """The rows the shapes belong to: the plain run (None) first, then the ablation rows in
+    the paper's order, then any others."""
     known = [row.name for row in ABLATION_ROWS]
-    row_names = list(dict.fromkeys(s.row for s in shapes))
-    row_names.sort(key=lambda r: -1 if r is None else known.index(r) if r in known else len(known))
-    labels = {row.name: row.label for row in ABLATION_ROWS}
-    rows = []
-    for row in row_names:
-        picked = [i for i, s in enumerate(shapes) if s.row == row]
-        generation = sorted({_generation(shapes[i].marker) for i in picked})
-        targets = np.repeat([index[shapes[i].caption] for i in picked], azimuths)
-        entry: dict[str, Any] = {
-            "row": row,
-            "label": labels.get(row, row) if row else None,
-            "generation": generation,
-            "shapes": len(picked),
-            "renders": len(targets),
-            "r_precision": {},
-            "paper": {},
-            "details": [
-                {"folder": str(shapes[i].folder.relative_to(root)), "caption": shapes[i].caption}
-                for i in picked
-            ],
-        }
-        for k, spec in enumerate(models):
-            queries = np.concatenate([embeddings[k][i] for i in picked])
-            similarity = queries @ text[k].T
-            credit = own_caption_credit(similarity, targets).reshape(len(picked), azimuths)
-            ranks = own_caption_rank(similarity, targets).reshape(len(picked), azimuths)
-            entry["r_precision"][spec] = float(credit.mean())
-            entry["paper"][spec] = _paper_figure(row, generation, spec)
-            for detail, c, r in zip(entry["details"], credit, ranks, strict=True):
-                detail.setdefault("credit", {})[spec] = float(c.mean())
-                detail.setdefault("rank", {})[spec] = [int(x) for x in r]
-        rows.append(entry)
-    return {
-        "version": 1,
-        "captions": len(captions),
-        "views": {
-            "elevation_deg": elevation_deg,
-            "azimuths_deg": [360.0 * i / azimuths for i in range(azimuths)],
-            "fov_deg": fov_deg,
-            "distance_radii": distance,
-            "resolution": resolution,
-            "background": "white",
-        },
-        "models": list(models),
-        "rows": rows,
+    rows = list(dict.fromkeys(s.row for s in shapes))
+    rows.sort(key=lambda r: -1 if r is None else known.index(r) if r in known else len(known))
+    return rows
+
+
+def _score_row(
+    row: str | None,
+    shapes: Sequence[FinishedShape],
+    index: dict[str, int],
+    embedded: _Embedded,
+    models: Sequence[str],
+    root: Path,
+    azimuths: int,
+) -> dict[str, Any]:
+    """One row's entry of the scores: its shapes, and per model the R-precision, the paper's
+    figure and each shape's mean credit and per-view ranks."""
+    labels = {r.name: r.label for r in ABLATION_ROWS}
+    picked = [i for i, s in enumerate(shapes) if s.row == row]
+    generation = sorted({_generation(shapes[i].marker) for i in picked})
+    targets = np.repeat([index[shapes[i].caption] for i in picked], azimuths)
+    entry: dict[str, Any] = {
+        "row": row,
+        "label": labels.get(row, row) if row else None,
+        "generation": generation,
+        "shapes": len(picked),
+        "renders": len(targets),
+        "r_precision": {},
+        "paper": {},
+        "details": [
+            {"folder": str(shapes[i].folder.relative_to(root)), "caption": shapes[i].caption}
+            for i in picked
+        ],
     }
+    for k, spec in enumerate(models):
+        similarity = np.concatenate([embedded.images[k][i] for i in picked]) @ embedded.text[k].T
+        credit = own_caption_credit(similarity, targets).reshape(len(picked), azimuths)
+        ranks = own_caption_rank(similarity, targets).reshape(len(picked), azimuths)
+        entry["r_precision"][spec] = r_precision(similarity, targets)
+        entry["paper"][spec] = _paper_figure(row, generation, spec)
+        for detail, c, r in zip(entry["details"], credit, ranks, strict=True):
+            detail.setdefault("credit", {})[spec] = float(c.mean())
+            detail.setdefault("rank", {})[spec] = [int(x) for x in r]
+    return entry
 
 
 def _paper_figure(row: str | None, generation: list[str], spec: str) -> dict[str, float] | None:

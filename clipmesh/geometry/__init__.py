@@ -5,8 +5,7 @@ numpy but not necessarily scipy or torch) may use them; the Loop operators (scip
 ``LimitSurface`` (torch) are imported on first use.
 """
 
-import importlib
-
+from ..lazy import lazy_attributes
 from .mesh import Triangulation, triangulate, triangulate_loops, validate_mesh, vertex_normals
 from .primitives import TriangleMesh, grid, icosahedron, icosphere, uv_sphere
 from .topology import MeshError, Topology
@@ -44,7 +43,4 @@ _LAZY = {
 }
 
 
-def __getattr__(name: str):
-    if name in _LAZY:
-        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__getattr__ = lazy_attributes(__name__, _LAZY)

@@ -194,11 +194,6 @@ class LimitSurface:
     def device(self) -> torch.device:
         return self.positions.device
 
-    @property
-    def corner_uvs(self) -> np.ndarray | None:
-        """[F_k,3,2] float32 UV of every face corner of the level-k mesh, or None."""
-        return None if self.uvs is None else self.uvs[self.uv_faces]
-
     def to(
         self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
     ) -> LimitSurface:

@@ -5,19 +5,13 @@
 or a local weights file); ``OfflineError`` is raised when weights are missing and cannot be
 fetched. ``DiffusionPrior`` (``prior``) samples CLIP image embeddings from text embeddings,
 and ``PriorTargets`` (``prior_targets``) turns it into the optimizer's prior-loss targets.
+``shipped`` names the project's own offline CLIP models and their vocabulary.
+
+The names below are imported on first use: ``clip``, ``prior`` and ``prior_targets`` need
+torch and open_clip, while ``shipped`` does not, and importing it must not pull them in.
 """
 
-from .clip import (
-    ClipGuidance,
-    ModelEntry,
-    ModelSpec,
-    OfflineError,
-    Tokenizer,
-    load_model,
-    resolve_weights,
-)
-from .prior import DiffusionPrior, PriorConfig
-from .prior_targets import PriorTargets
+from ..lazy import lazy_attributes
 
 __all__ = [
     "ClipGuidance",
@@ -31,3 +25,20 @@ __all__ = [
     "load_model",
     "resolve_weights",
 ]
+
+# Name -> the submodule that defines it.
+_LAZY = {
+    "ClipGuidance": "clip",
+    "ModelEntry": "clip",
+    "ModelSpec": "clip",
+    "OfflineError": "clip",
+    "Tokenizer": "clip",
+    "load_model": "clip",
+    "resolve_weights": "clip",
+    "DiffusionPrior": "prior",
+    "PriorConfig": "prior",
+    "PriorTargets": "prior_targets",
+}
+
+
+__getattr__ = lazy_attributes(__name__, _LAZY)

@@ -512,7 +512,7 @@ class ClipGuidance(nn.Module):
             HF_HUB_OFFLINE is set; False: cache first, then download. Missing weights that
             cannot be fetched raise one ``OfflineError``, at once.
         models: already-built members ``(model, tokenizer, input_size, mean, std)`` instead of
-            ``specs`` (tests pass tiny in-process models); see also ``from_models``.
+            ``specs`` (tests pass tiny in-process models).
 
     Attributes:
         input_sizes: each model's input side in pixels (height where not square).
@@ -564,30 +564,6 @@ class ClipGuidance(nn.Module):
         # prompt -> per-model [D_m] embeddings. A plain dict: not part of the state_dict.
         self._text_cache: dict[str, list[Tensor]] = {}
         self.eval()
-
-    @classmethod
-    def from_models(
-        cls,
-        models: Sequence[nn.Module],
-        tokenizers: Sequence[Tokenizer] | Tokenizer,
-        *,
-        device: str | torch.device = "cpu",
-        names: Sequence[str | None] | None = None,
-    ) -> ClipGuidance:
-        """Guidance from already-built open_clip models (one tokenizer each, or one for all).
-
-        Input size, mean and std come from each model's own preprocessing config
-        (``open_clip.get_model_preprocess_cfg``), as ``create_model`` set it.
-        """
-        if callable(tokenizers):
-            tokenizers = [tokenizers] * len(models)
-        if len(tokenizers) != len(models):
-            raise ValueError(f"{len(models)} models but {len(tokenizers)} tokenizers")
-        entries: list[ModelEntry] = []
-        for model, tokenizer in zip(models, tokenizers, strict=True):
-            pp = open_clip.get_model_preprocess_cfg(model)
-            entries.append((model, tokenizer, pp["size"], tuple(pp["mean"]), tuple(pp["std"])))
-        return cls(models=entries, device=device, names=names)
 
     def train(self, mode: bool = True) -> ClipGuidance:
         # The encoders are fixed functions: an optimizer calling .train() on everything must

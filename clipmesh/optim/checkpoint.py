@@ -33,8 +33,6 @@ from ..io.atomic import atomic_write
 __all__ = [
     "CHECKPOINT_NAME",
     "CheckpointError",
-    "checkpoint_path",
-    "latest_checkpoint",
     "load_checkpoint",
     "save_checkpoint",
 ]
@@ -51,22 +49,6 @@ _SEQUENCES = (list, tuple, torch.Size)
 
 class CheckpointError(ValueError):
     """A checkpoint file that is missing, truncated, corrupt or holds disallowed objects."""
-
-
-def checkpoint_path(folder: str | os.PathLike) -> Path:
-    """The checkpoint file of the run whose output folder is ``folder``."""
-    return Path(folder) / CHECKPOINT_NAME
-
-
-def latest_checkpoint(folder: str | os.PathLike) -> Path | None:
-    """The checkpoint to resume from in ``folder``, or None if there is none.
-
-    With the one-file convention this is ``folder / "checkpoint.pt"`` when it exists. Temporary
-    files a killed save may have left (``.checkpoint.pt.*.tmp``) are never returned: they may be
-    incomplete, and the file they were meant to replace is still intact.
-    """
-    path = checkpoint_path(folder)
-    return path if path.is_file() else None
 
 
 def _check_state(value: Any, where: str) -> None:

@@ -120,10 +120,7 @@ class Config:
     @classmethod
     def from_dict(cls, data: dict) -> Config:
         """Inverse of :meth:`to_dict`; unknown keys are an error that names them."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - names
-        if unknown:
-            raise ValueError(f"unknown config keys: {sorted(unknown)}")
+        _check_known(data)
         values = dict(data)
         if "clip_models" in values:
             values["clip_models"] = tuple(tuple(m) for m in values["clip_models"])
@@ -173,10 +170,18 @@ PRESETS: dict[str, dict] = {
 }
 
 
+def _check_known(keys) -> None:
+    """Raises ValueError naming the keys that are not Config fields."""
+    unknown = set(keys) - {f.name for f in dataclasses.fields(Config)}
+    if unknown:
+        raise ValueError(f"unknown config keys: {sorted(unknown)}")
+
+
 def preset(name: str, **overrides) -> Config:
-    """The named preset with ``overrides`` applied."""
+    """The named preset with ``overrides`` applied; ValueError for an unknown name or key."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    _check_known(overrides)
     return Config(**{**PRESETS[name], **overrides})
 
 

@@ -225,128 +225,200 @@ def _generate(
     resume: bool,
 ) -> Result:
     """``generate`` once the device is picked and determinism is set."""
-    if guidance is None:
-        guidance = load_guidance(config)
-    rng = np.random.default_rng(config.seed)
-    generator = torch.Generator().manual_seed(config.seed)
-    states = [ObjectState.build(obj, config, device, rng) for obj in scene.objects]
-    params = [p for s in states for p in s.parameters()]
-    optimizer = torch.optim.Adam(params, lr=config.lr)
-    run = _Run(laplacian=config.laplacian_start)
-    checkpoint = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir else None
-    if resume and checkpoint is not None and checkpoint.exists():
-        _restore(load_checkpoint(checkpoint), params, optimizer, generator, run)
-        log.info("resumed from %s at iteration %d", checkpoint, run.iteration)
-
-    centre, radius = scene.bounding_sphere()
-    # Without the high-resolution step (an ablation), views are rendered at CLIP's input size.
-    res = config.render_res if config.high_res else max(guidance.input_sizes)
-    neighbours = tangent_keys = None
-    if prior_active and prior is None:
-        prior = _load_prior(config, guidance, device)
-    prior_targets = {}
-    if prior_active:
-        prompts = {scene.prompt} | {o.prompt for o in scene.objects if o.prompt}
-        prior_targets = {p: list(prior(p)) for p in prompts}
-    context = _Context(
-        scene, states, config, guidance, generator, device, res, centre, radius, prior_targets,
-        noise_generator=None if device.type == "cpu" else torch.Generator(device=device),
-    )  # fmt: skip
-    good, good_at = _snapshot(params, optimizer), run.iteration
-    start = time.perf_counter()
-    start_iteration = run.iteration
-
-    def results() -> list[ObjectResult]:
-        return [_object_result(s, config) for s in states]
-
+    loop = _Loop.start(scene, config, device, prior_active, guidance, prior, checkpoint_dir, resume)
     out_of_memory = False
     try:
-        while run.iteration < config.iterations:
-            it = run.iteration
-            for group in optimizer.param_groups:
-                group["lr"] = config.lr * run.lr_scale * lr_factor(it, config.lr_decay)
-            run.laplacian = laplacian_weight(
-                run.laplacian, it, config.laplacian_min, config.laplacian_decay
-            )
-            mesh = scene_mesh(states, config)
-            if neighbours is None:  # topology only: once a run
-                neighbours = edge_neighbours(mesh.tris)
-                tangent_keys = tangent_corner_index(mesh.tris, mesh.uv_faces, len(mesh.positions))
-            mesh.neighbours, mesh.tangent_keys = neighbours, tangent_keys
-            parts = _losses(context, mesh, it, run.laplacian)
-            loss = sum(parts.values())
-            optimizer.zero_grad(set_to_none=True)
-            # Stepped before the loss is looked at, even when it is not finite (the step is then
-            # undone below): on a GPU, reading the loss first would wait for the forward pass
-            # before the backward could be queued. One host sync an iteration, here.
-            loss.backward()
-            optimizer.step()
-            for s in states:
-                s.clamp_maps()
-            loss_value, params_finite = _read_step(loss, params)
-            finite = math.isfinite(loss_value) and params_finite
-            if not finite:
-                run.bad_in_a_row += 1
-                run.lr_scale *= 0.5
-                _load_snapshot(good, params, optimizer)
-                log.warning(
-                    "iteration %d: non-finite %s; restored the last good state, learning "
-                    "rate halved (x%.3g)",
-                    it,
-                    "loss" if not math.isfinite(loss_value) else "parameters",
-                    run.lr_scale,
-                )
-                if run.bad_in_a_row >= MAX_BAD_STEPS:
-                    raise NumericalError(
-                        f"the optimization became numerically unstable: {MAX_BAD_STEPS} "
-                        f"non-finite steps in a row at iteration {it}; the result holds the last "
-                        "good state (try a lower learning rate)",
-                        Result(results(), run.losses, run.iteration, stopped=True),
-                    )
-                continue
-            run.bad_in_a_row = 0
-            run.losses.append(loss_value)
-            run.iteration += 1
-            done = run.iteration
-            # The checkpoint first: a run stopped from the callback can still be resumed from here.
-            if (
-                checkpoint is not None
-                and config.checkpoint_every
-                and done % config.checkpoint_every == 0
-            ):
-                save_checkpoint(checkpoint, _checkpoint_state(params, optimizer, generator, run))
-            if done % config.progress_every == 0 or done == config.iterations:
-                good, good_at = _snapshot(params, optimizer), done
-                if on_progress is not None:
-                    elapsed = time.perf_counter() - start
-                    rate = elapsed / max(1, done - start_iteration)
-                    stop = on_progress(
-                        Progress(
-                            done,
-                            config.iterations,
-                            run.losses[-1],
-                            _values(parts),
-                            elapsed,
-                            rate * (config.iterations - done),
-                            results,
-                        )
-                    )
-                    if stop:
-                        log.info("stopped at iteration %d on request", done)
-                        return Result(results(), run.losses, done, stopped=True)
+        while loop.run.iteration < config.iterations:
+            parts = loop.step()
+            if parts is not None and loop.report(parts, on_progress):
+                log.info("stopped at iteration %d on request", loop.run.iteration)
+                return loop.result(stopped=True)
     except Exception as error:
         if not is_out_of_memory(error):
             raise
         out_of_memory = True  # handled below, once the traceback and its tensors are released
     if out_of_memory:
-        loss = parts = mesh = None
+        parts = None
+        raise loop.out_of_memory()
+    return loop.result()
+
+
+@dataclass
+class _Loop:
+    """One run as it goes: the fixed context, the parameters and their optimizer, the run's
+    counters, and the last good state that a non-finite step falls back to."""
+
+    ctx: _Context
+    params: list[torch.Tensor]
+    optimizer: torch.optim.Optimizer
+    run: _Run
+    checkpoint: Path | None
+    good: dict
+    good_at: int
+    start_iteration: int
+    start_s: float
+    # The render mesh's neighbours and tangent keys: topology only, computed once a run.
+    topology: tuple[torch.Tensor, torch.Tensor] | None = None
+
+    @classmethod
+    def start(
+        cls,
+        scene: Scene,
+        config: Config,
+        device: torch.device,
+        prior_active: bool,
+        guidance,
+        prior: Callable[[str], Sequence[torch.Tensor]] | None,
+        checkpoint_dir: str | Path | None,
+        resume: bool,
+    ) -> _Loop:
+        """The parameters, the optimizer and the context of a run (resumed from
+        ``checkpoint_dir`` with ``resume``)."""
+        if guidance is None:
+            guidance = load_guidance(config)
+        rng = np.random.default_rng(config.seed)
+        generator = torch.Generator().manual_seed(config.seed)
+        states = [ObjectState.build(obj, config, device, rng) for obj in scene.objects]
+        params = [p for s in states for p in s.parameters()]
+        optimizer = torch.optim.Adam(params, lr=config.lr)
+        run = _Run(laplacian=config.laplacian_start)
+        checkpoint = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir else None
+        if resume and checkpoint is not None and checkpoint.exists():
+            _restore(load_checkpoint(checkpoint), params, optimizer, generator, run)
+            log.info("resumed from %s at iteration %d", checkpoint, run.iteration)
+        centre, radius = scene.bounding_sphere()
+        # Without the high-resolution step (an ablation), views render at CLIP's input size.
+        res = config.render_res if config.high_res else max(guidance.input_sizes)
+        ctx = _Context(
+            scene, states, config, guidance, generator, device, res, centre, radius,
+            _prior_targets(scene, config, guidance, device, prior) if prior_active else {},
+            noise_generator=None if device.type == "cpu" else torch.Generator(device=device),
+        )  # fmt: skip
+        good = _snapshot(params, optimizer)
+        return cls(
+            ctx, params, optimizer, run, checkpoint, good, run.iteration, run.iteration,
+            time.perf_counter(),
+        )  # fmt: skip
+
+    def results(self) -> list[ObjectResult]:
+        return [_object_result(s, self.ctx.config) for s in self.ctx.states]
+
+    def result(self, stopped: bool = False) -> Result:
+        return Result(self.results(), self.run.losses, self.run.iteration, stopped=stopped)
+
+    def step(self) -> dict[str, torch.Tensor] | None:
+        """One iteration: its loss terms, or None when the step went non-finite and was
+        undone (:class:`NumericalError` after ``MAX_BAD_STEPS`` in a row)."""
+        ctx, run, config = self.ctx, self.run, self.ctx.config
+        it = run.iteration
+        for group in self.optimizer.param_groups:
+            group["lr"] = config.lr * run.lr_scale * lr_factor(it, config.lr_decay)
+        run.laplacian = laplacian_weight(
+            run.laplacian, it, config.laplacian_min, config.laplacian_decay
+        )
+        mesh = scene_mesh(ctx.states, config)
+        if self.topology is None:
+            self.topology = (
+                edge_neighbours(mesh.tris),
+                tangent_corner_index(mesh.tris, mesh.uv_faces, len(mesh.positions)),
+            )
+        mesh.neighbours, mesh.tangent_keys = self.topology
+        parts = _losses(ctx, mesh, it, run.laplacian)
+        loss = sum(parts.values())
+        self.optimizer.zero_grad(set_to_none=True)
+        # Stepped before the loss is looked at, even when it is not finite (the step is then
+        # undone below): on a GPU, reading the loss first would wait for the forward pass
+        # before the backward could be queued. One host sync an iteration, here.
+        loss.backward()
+        self.optimizer.step()
+        for s in ctx.states:
+            s.clamp_maps()
+        loss_value, params_finite = _read_step(loss, self.params)
+        if not (math.isfinite(loss_value) and params_finite):
+            self._undo(it, "loss" if not math.isfinite(loss_value) else "parameters")
+            return None
+        run.bad_in_a_row = 0
+        run.losses.append(loss_value)
+        run.iteration += 1
+        # The checkpoint before the report: a run stopped from the callback can resume here.
+        every = config.checkpoint_every
+        if self.checkpoint is not None and every and run.iteration % every == 0:
+            state = _checkpoint_state(self.params, self.optimizer, ctx.generator, run)
+            save_checkpoint(self.checkpoint, state)
+        return parts
+
+    def _undo(self, it: int, what: str) -> None:
+        """Back to the last good state at a halved learning rate, or the end of the run."""
+        run = self.run
+        run.bad_in_a_row += 1
+        run.lr_scale *= 0.5
+        _load_snapshot(self.good, self.params, self.optimizer)
+        log.warning(
+            "iteration %d: non-finite %s; restored the last good state, learning rate "
+            "halved (x%.3g)",
+            it,
+            what,
+            run.lr_scale,
+        )
+        if run.bad_in_a_row >= MAX_BAD_STEPS:
+            raise NumericalError(
+                f"the optimization became numerically unstable: {MAX_BAD_STEPS} non-finite "
+                f"steps in a row at iteration {it}; the result holds the last good state (try "
+                "a lower learning rate)",
+                self.result(stopped=True),
+            )
+
+    def report(
+        self, parts: dict[str, torch.Tensor], on_progress: Callable[[Progress], bool | None] | None
+    ) -> bool:
+        """Every ``progress_every`` iterations and at the end: keep the state as the last
+        good one and call ``on_progress``; True when it asks to stop."""
+        config, done = self.ctx.config, self.run.iteration
+        if done % config.progress_every != 0 and done != config.iterations:
+            return False
+        self.good, self.good_at = _snapshot(self.params, self.optimizer), done
+        if on_progress is None:
+            return False
+        elapsed = time.perf_counter() - self.start_s
+        rate = elapsed / max(1, done - self.start_iteration)
+        progress = Progress(
+            done,
+            config.iterations,
+            self.run.losses[-1],
+            _values(parts),
+            elapsed,
+            rate * (config.iterations - done),
+            self.results,
+        )
+        return bool(on_progress(progress))
+
+    def out_of_memory(self) -> OutOfMemory:
+        """The error that ends a run out of device memory, with the last good state."""
+        device, config = self.ctx.device, self.ctx.config
         if device.type == "cuda":
             torch.cuda.empty_cache()
-        _load_snapshot(good, params, optimizer)
-        message = out_of_memory_message(device, config.batch, res)
-        log.error("iteration %d: %s", run.iteration, message)
-        raise OutOfMemory(message, Result(results(), run.losses[:good_at], good_at, stopped=True))
-    return Result(results(), run.losses, run.iteration)
+        _load_snapshot(self.good, self.params, self.optimizer)
+        message = out_of_memory_message(device, config.batch, self.ctx.res)
+        log.error("iteration %d: %s", self.run.iteration, message)
+        good_at = self.good_at
+        return OutOfMemory(
+            message, Result(self.results(), self.run.losses[:good_at], good_at, stopped=True)
+        )
+
+
+def _prior_targets(
+    scene: Scene,
+    config: Config,
+    guidance,
+    device: torch.device,
+    prior: Callable[[str], Sequence[torch.Tensor]] | None,
+) -> dict[str, list[torch.Tensor]]:
+    """Prompt -> the prior's target embeddings, for the scene's prompt and the objects' own;
+    the prior of ``config.prior_checkpoint`` when none is given."""
+    if prior is None:
+        prior = _load_prior(config, guidance, device)
+    prompts = {scene.prompt} | {o.prompt for o in scene.objects if o.prompt}
+    return {p: list(prior(p)) for p in prompts}
 
 
 @dataclass

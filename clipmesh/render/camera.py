@@ -29,7 +29,6 @@ __all__ = [
     "image_offsets",
     "light_directions",
     "look_at",
-    "offset_matrix",
     "orbit_eye",
     "perspective",
     "reposition_shifts",
@@ -392,8 +391,7 @@ def image_offsets(
     Returns:
         [B,2] (dx, dy) uniform in [-max_offset, max_offset], in NDC units: 1 is half the image
         width (dx) or height (dy); +dx moves the object right, +dy up (towards row 0).
-        Apply with :func:`apply_image_offsets` or fold into the projection with
-        :func:`offset_matrix`.
+        Apply with :func:`apply_image_offsets`.
     """
     u = torch.rand(n, 2, generator=generator, dtype=torch.float64, device=generator.device)
     return ((2 * u - 1) * max_offset).to(dtype=dtype, device=device)
@@ -451,11 +449,3 @@ def apply_image_offsets(clip: torch.Tensor, offsets: torch.Tensor) -> torch.Tens
     """
     shift = offsets[:, None, :] * clip[..., 3:4]
     return torch.cat([clip[..., :2] + shift, clip[..., 2:]], dim=-1)
-
-
-def offset_matrix(offsets: torch.Tensor) -> torch.Tensor:
-    """[B,4,4] clip-space matrices doing :func:`apply_image_offsets`: ``T @ proj @ view``."""
-    matrix = torch.eye(4, dtype=offsets.dtype, device=offsets.device).repeat(len(offsets), 1, 1)
-    matrix[:, 0, 3] = offsets[:, 0]
-    matrix[:, 1, 3] = offsets[:, 1]
-    return matrix

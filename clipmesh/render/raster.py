@@ -95,11 +95,6 @@ def _screen(clip: torch.Tensor, height: int, width: int) -> torch.Tensor:
     return torch.stack([col, row, ndc[..., 2]], dim=-1)
 
 
-def _edge(ax, ay, bx, by, px, py):
-    """Edge function of the directed edge a->b at p: twice the signed area of (a, b, p)."""
-    return (bx - ax) * (py - ay) - (by - ay) * (px - ax)
-
-
 def rasterize_fragments(
     clip_pos: torch.Tensor,
     tris: torch.Tensor,

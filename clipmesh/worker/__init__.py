@@ -1,6 +1,7 @@
 """The worker: the child process that runs the engine for Blender (``python -m clipmesh.worker``).
 
-This package's ``__init__`` and ``messages`` import only numpy and the standard library, so the
-Blender side can build and read the messages without torch; ``run`` (the process itself) imports
-the engine.
+Torch-free, numpy and the standard library only, for the Blender side: this package's
+``__init__``, ``messages`` (building and reading the messages), ``process`` (the client end:
+starting the worker and talking to it) and ``child`` (a child process with its log tail, also
+used by the add-on's dependency installer). ``run`` (the process itself) imports the engine.
 """

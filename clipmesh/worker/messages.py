@@ -9,11 +9,14 @@ anything, indices do not.
 
 Blender -> worker
     ``start``: ``prompt``, ``preset`` (a ``Config`` preset name), ``config`` (overrides of the
-    preset), ``preview`` (:class:`Preview` as a dict) and ``objects`` (one :class:`ObjectSpec`
-    each, without its arrays). Arrays per object: ``vertices`` [V,3] float64 world space,
-    ``faces`` [F,3] int32, optional ``uvs`` [T,2] float32 + ``uv_faces`` [F,3] int32, optional
-    ``albedo`` [H,W,4] float32 (row 0 at the top) of a frozen object.
-    ``stop``: no fields. The run ends at its next update (within ``Preview.every``
+    preset), ``streaming`` (:class:`Streaming` as a dict) and ``objects``: per
+    :class:`~clipmesh.scene.SceneObject` its ``name``, ``trainable`` (a list, empty: frozen),
+    ``transform`` (4x4 nested lists, object to world), ``prompt`` and ``level`` (each null for
+    none). Arrays per object: ``vertices`` [V,3] float64 object-local, ``faces`` [F,3] int32,
+    optional ``uvs`` [T,2] float32 + ``uv_faces`` [F,3] int32, optional ``albedo`` [H,W,4] and
+    ``normal_map`` [H,W,3] float32 (row 0 at the top). The worker decodes them into the very
+    ``SceneObject`` Blender built, whose own checks run again on the untrusted copy.
+    ``stop``: no fields. The run ends at its next update (within ``Streaming.every``
     iterations) and the worker sends ``done``; closing the worker's stdin does the same.
 
 Worker -> Blender (vertices come back in each object's local space, maps in Blender's pixel
@@ -24,7 +27,7 @@ layout, so that applying them is one ``foreach_set`` each)
     ``progress``, so the iteration shown is never ahead of the mesh shown.
     ``progress``: ``iteration``, ``iterations``, ``loss``, ``parts``, ``elapsed_s``, ``eta_s``.
     ``update``: ``iteration``, ``objects``; per object ``vertices`` [N,3] float32 and, every
-    ``Preview.maps_every`` updates, ``albedo`` and ``normal`` [h,w,4] float32 pixels.
+    ``Streaming.maps_every`` updates, ``albedo`` and ``normal`` [h,w,4] float32 pixels.
     ``done``: as ``update`` with the maps always present at full resolution, plus ``stopped``
     (the user stopped the run) and ``iterations`` (how many ran).
     ``error``: ``message``, ``kind`` (``input``: the scene or settings; ``setup``: the worker's
@@ -42,87 +45,58 @@ from typing import Any
 import numpy as np
 
 from ..protocol import Message, ProtocolError
+from ..scene import SceneObject
 
 __all__ = [
-    "ERROR_KINDS",
-    "TRAINABLE_PARTS",
-    "ObjectSpec",
-    "ObjectState",
-    "Preview",
+    "ObjectUpdate",
     "StartRequest",
+    "Streaming",
     "decode_start",
-    "decode_state",
     "decode_topology",
+    "decode_update",
     "encode_start",
-    "encode_state",
     "encode_topology",
+    "encode_update",
     "pixels_from_map",
 ]
 
-#: What an object may optimize (the engine's ``scene.TRAINABLE``, spelled out here because this
-#: module must not import the engine).
-TRAINABLE_PARTS = ("vertices", "texture", "normal_map")
-ERROR_KINDS = ("input", "setup", "offline", "numerical", "memory", "internal")
-
 
 @dataclass
-class ObjectSpec:
-    """One object taking part, as Blender sends it.
-
-    Attributes:
-        name: the Blender object's name (for messages only).
-        vertices: [V,3] world-space positions (modifiers applied).
-        faces: [F,3] triangle vertex indices.
-        matrix_world: [4,4] object-to-world matrix; results come back in its local space.
-        trainable: parts to optimize (a subset of :data:`TRAINABLE_PARTS`); empty = frozen.
-        uvs, uv_faces: [T,2] UVs and [F,3] corner indices, or None.
-        albedo: [H,W,4] RGBA in [0,1], row 0 at the top, or None.
-        color: RGBA of a frozen object without an image, or None.
-        prompt: the object's own prompt, or None.
-        level: its limit-surface level, or None for the configured one.
-    """
-
-    name: str
-    vertices: np.ndarray
-    faces: np.ndarray
-    matrix_world: np.ndarray
-    trainable: tuple[str, ...] = TRAINABLE_PARTS
-    uvs: np.ndarray | None = None
-    uv_faces: np.ndarray | None = None
-    albedo: np.ndarray | None = None
-    color: tuple[float, float, float, float] | None = None
-    prompt: str | None = None
-    level: int | None = None
-
-
-@dataclass
-class Preview:
+class Streaming:
     """How often the viewport hears from a run.
 
     Attributes:
         every: iterations between updates (the config's ``progress_every``).
         maps_every: updates between refreshes of the maps (they cost far more than vertices).
-        maps_res: largest side of the preview maps in pixels (``done`` is full resolution).
+        maps_res: largest side of the streamed maps in pixels (``done`` is full resolution).
+
+    Raises:
+        ValueError: for a value that is not a positive integer.
     """
 
     every: int = 10
     maps_every: int = 3
     maps_res: int = 256
 
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"streaming.{name} must be a positive integer, got {value!r}")
+
 
 @dataclass
 class StartRequest:
-    """A decoded ``start`` message."""
+    """A ``start`` message: the scene's objects and prompt, and the run's settings."""
 
     prompt: str
-    objects: list[ObjectSpec]
+    objects: list[SceneObject]
     preset: str = "draft"
     config: dict[str, Any] = field(default_factory=dict)
-    preview: Preview = field(default_factory=Preview)
+    streaming: Streaming = field(default_factory=Streaming)
 
 
 @dataclass
-class ObjectState:
+class ObjectUpdate:
     """One optimized object in an ``update`` or ``done`` message (local space, Blender layout).
 
     Attributes:
@@ -170,84 +144,98 @@ def _optional(message: Message, name: str, dtype: str, shape: Sequence[int | Non
 # start
 
 
+def _object_arrays(i: int, obj: SceneObject) -> dict[str, np.ndarray]:
+    arrays = {
+        f"{i}.vertices": np.asarray(obj.vertices, dtype=np.float64),
+        f"{i}.faces": np.asarray(obj.faces, dtype=np.int32),
+    }
+    if obj.uvs is not None:
+        arrays[f"{i}.uvs"] = np.asarray(obj.uvs, dtype=np.float32)
+        arrays[f"{i}.uv_faces"] = np.asarray(obj.uv_faces, dtype=np.int32)
+    for what in ("albedo", "normal_map"):
+        image = getattr(obj, what)
+        if image is not None:
+            arrays[f"{i}.{what}"] = np.asarray(image, dtype=np.float32)
+    return arrays
+
+
 def encode_start(request: StartRequest) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """(fields, arrays) of the ``start`` message for ``request``."""
     objects, arrays = [], {}
-    for i, spec in enumerate(request.objects):
+    for i, obj in enumerate(request.objects):
         objects.append(
             {
-                "name": spec.name,
-                "trainable": list(spec.trainable),
-                "matrix_world": np.asarray(spec.matrix_world, dtype=float).tolist(),
-                "color": None if spec.color is None else [float(c) for c in spec.color],
-                "prompt": spec.prompt or None,
-                "level": spec.level,
+                "name": obj.name,
+                "trainable": sorted(obj.trainable),
+                "transform": obj.transform.tolist(),
+                "prompt": obj.prompt,
+                "level": obj.level,
             }
         )
-        arrays[f"{i}.vertices"] = np.asarray(spec.vertices, dtype=np.float64)
-        arrays[f"{i}.faces"] = np.asarray(spec.faces, dtype=np.int32)
-        if spec.uvs is not None and spec.uv_faces is not None:
-            arrays[f"{i}.uvs"] = np.asarray(spec.uvs, dtype=np.float32)
-            arrays[f"{i}.uv_faces"] = np.asarray(spec.uv_faces, dtype=np.int32)
-        if spec.albedo is not None:
-            arrays[f"{i}.albedo"] = np.asarray(spec.albedo, dtype=np.float32)
+        arrays.update(_object_arrays(i, obj))
     fields = {
         "prompt": request.prompt,
         "preset": request.preset,
         "config": dict(request.config),
-        "preview": asdict(request.preview),
+        "streaming": asdict(request.streaming),
         "objects": objects,
     }
     return fields, arrays
 
 
+def _field(fields: Mapping[str, Any], key: str, kind: type | tuple[type, ...], what: str) -> Any:
+    """``fields[key]``, which must be present and of ``kind``."""
+    if key not in fields:
+        raise ProtocolError(f"start message: {what} lacks {key!r}")
+    value = fields[key]
+    if not isinstance(value, kind):
+        raise ProtocolError(f"start message: {what} has a bad {key!r}: {value!r:.80}")
+    return value
+
+
+def _decode_object(message: Message, i: int, fields: Mapping[str, Any]) -> SceneObject:
+    what = f"object {i}"
+    trainable = _field(fields, "trainable", list, what)
+    if not all(isinstance(part, str) for part in trainable):
+        raise ProtocolError(f"start message: {what}: 'trainable' must be a list of names")
+    faces = _array(message, f"{i}.faces", "int32", (None, 3))
+    # SceneObject checks the rest (names, transform, mesh, UVs, maps, level): one place.
+    return SceneObject(
+        name=_field(fields, "name", str, what),
+        vertices=_array(message, f"{i}.vertices", "float64", (None, 3)),
+        faces=faces.astype(np.int64),
+        uvs=_optional(message, f"{i}.uvs", "float32", (None, 2)),
+        uv_faces=_optional(message, f"{i}.uv_faces", "int32", (len(faces), 3)),
+        albedo=_optional(message, f"{i}.albedo", "float32", (None, None, 4)),
+        normal_map=_optional(message, f"{i}.normal_map", "float32", (None, None, 3)),
+        transform=_field(fields, "transform", list, what),
+        trainable=trainable,
+        prompt=_field(fields, "prompt", (str, type(None)), what),
+        level=_field(fields, "level", (int, type(None)), what),
+    )
+
+
 def decode_start(message: Message) -> StartRequest:
-    """The :class:`StartRequest` of a ``start`` message; ``ProtocolError`` if anything is off."""
+    """The :class:`StartRequest` of a ``start`` message.
+
+    Raises:
+        ProtocolError: for a malformed message; ``ValueError`` (``MeshError`` among them),
+            naming the object, for an object its own checks refuse.
+    """
     f = message.fields
-    prompt, objects = f.get("prompt"), f.get("objects")
-    if not isinstance(prompt, str):
-        raise ProtocolError("start message: 'prompt' must be a string")
-    if not isinstance(objects, list) or not all(isinstance(o, dict) for o in objects):
-        raise ProtocolError("start message: 'objects' must be a list of objects")
-    config, preview = f.get("config", {}), f.get("preview", {})
-    if not isinstance(config, dict) or not isinstance(preview, dict):
-        raise ProtocolError("start message: 'config' and 'preview' must be objects")
+    prompt = _field(f, "prompt", str, "the message")
+    objects = _field(f, "objects", list, "the message")
+    config = _field(f, "config", dict, "the message")
+    streaming = _field(f, "streaming", dict, "the message")
     try:
-        preview = Preview(**preview)
+        streaming = Streaming(**streaming)
     except TypeError as error:
-        raise ProtocolError(f"start message: bad 'preview': {error}") from None
-    specs = []
-    for i, o in enumerate(objects):
-        trainable = tuple(o.get("trainable", ()))
-        unknown = set(trainable) - set(TRAINABLE_PARTS)
-        if unknown:
-            raise ProtocolError(f"start message: object {i} has unknown parts {sorted(unknown)}")
-        matrix = np.asarray(o.get("matrix_world", np.eye(4).tolist()), dtype=np.float64)
-        if matrix.shape != (4, 4):
-            raise ProtocolError(f"start message: object {i} matrix_world is not 4x4")
-        vertices = _array(message, f"{i}.vertices", "float64", (None, 3))
-        faces = _array(message, f"{i}.faces", "int32", (None, 3))
-        uvs = _optional(message, f"{i}.uvs", "float32", (None, 2))
-        uv_faces = _optional(message, f"{i}.uv_faces", "int32", (len(faces), 3))
-        if (uvs is None) != (uv_faces is None):
-            raise ProtocolError(f"start message: object {i} needs both uvs and uv_faces")
-        color = o.get("color")
-        specs.append(
-            ObjectSpec(
-                name=str(o.get("name", f"object {i}")),
-                vertices=vertices,
-                faces=faces.astype(np.int64),
-                matrix_world=matrix,
-                trainable=trainable,
-                uvs=None if uvs is None else uvs.astype(np.float64),
-                uv_faces=None if uv_faces is None else uv_faces.astype(np.int64),
-                albedo=_optional(message, f"{i}.albedo", "float32", (None, None, 4)),
-                color=None if color is None else tuple(float(c) for c in color),
-                prompt=o.get("prompt") or None,
-                level=o.get("level"),
-            )
-        )
-    return StartRequest(prompt, specs, str(f.get("preset", "draft")), config, preview)
+        raise ProtocolError(f"start message: bad 'streaming': {error}") from None
+    if not all(isinstance(o, dict) for o in objects):
+        raise ProtocolError("start message: 'objects' must be a list of objects")
+    decoded = [_decode_object(message, i, o) for i, o in enumerate(objects)]
+    preset = _field(f, "preset", str, "the message")
+    return StartRequest(prompt, decoded, preset, config, streaming)
 
 
 # --------------------------------------------------------------------------------------------
@@ -296,8 +284,8 @@ def pixels_from_map(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image[::-1])
 
 
-def encode_state(
-    iteration: int, objects: Iterable[ObjectState]
+def encode_update(
+    iteration: int, objects: Iterable[ObjectUpdate]
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """(fields, arrays) of an ``update`` (or, with more fields added, ``done``) message."""
     indices, arrays = [], {}
@@ -311,12 +299,12 @@ def encode_state(
     return {"iteration": int(iteration), "objects": indices}, arrays
 
 
-def decode_state(message: Message, n_objects: int) -> list[ObjectState]:
+def decode_update(message: Message, n_objects: int) -> list[ObjectUpdate]:
     """The objects of an ``update`` or ``done`` message."""
     states = []
     for i in _index_list(message.fields.get("objects"), n_objects, f"{message.type} message"):
         states.append(
-            ObjectState(
+            ObjectUpdate(
                 index=i,
                 vertices=_array(message, f"{i}.vertices", "float32", (None, 3)),
                 albedo=_optional(message, f"{i}.albedo", "float32", (None, None, 4)),

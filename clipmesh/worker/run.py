@@ -7,7 +7,7 @@ Message flow (types and fields in :mod:`clipmesh.worker.messages`)::
                                      (scene, config; bad input: error "input", exit 2)
                               <----- log ...                   (the engine's INFO+ records)
                               <----- topology                  once, before the first update
-                              <----- update                    every Preview.every iterations:
+                              <----- update                    every Streaming.every iterations:
                               <----- progress                  vertices, maps every maps_every
     stop (or stdin closed) -------->
                               <----- done                      full maps, stopped, iterations
@@ -24,7 +24,6 @@ imported only once the input has been checked, so input errors come back at once
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import os
@@ -39,9 +38,9 @@ import numpy as np
 from ..geometry import MeshError
 from ..optim.config import Config, preset
 from ..protocol import BLENDER_TO_WORKER, MessageReader, ProtocolError, write_message
-from ..scene import Scene, SceneObject
+from ..scene import Scene
 from . import messages
-from .messages import ObjectSpec, ObjectState, StartRequest
+from .messages import ObjectUpdate, StartRequest
 
 if TYPE_CHECKING:
     from ..optim.loop import ObjectResult, Progress, Result
@@ -54,7 +53,6 @@ __all__ = [
     "area_downsample",
     "config_from_request",
     "main",
-    "scene_from_request",
     "take_std_streams",
 ]
 
@@ -63,12 +61,6 @@ log = logging.getLogger(__name__)
 EXIT_DONE = 0  # ``done`` was sent
 EXIT_ERROR = 1  # ``error`` (offline, numerical, internal) was sent, or Blender went away
 EXIT_INPUT = 2  # ``error`` of kind "input": a bad start message or a malformed frame
-
-#: Side of the constant map that paints an object with one colour.
-_PLAIN_SIZE = 4
-#: Condition number above which an object's matrix_world counts as singular.
-_MAX_CONDITION = 1e10
-
 
 #: ``extra`` of a log record that goes to stderr only, not to Blender as a ``log`` message.
 _LOCAL = {"stderr_only": True}
@@ -126,80 +118,15 @@ class _ForwardHandler(logging.Handler):
 
 
 # --------------------------------------------------------------------------------------------
-# Input: the scene and the config of a start message
-
-
-def _fixed_albedo(spec: ObjectSpec) -> np.ndarray | None:
-    """The map of an object whose texture is not optimized: its image where it has UVs to map
-    it with, else its plain colour (the image's mean without one); None: the engine's grey."""
-    if spec.albedo is not None and spec.uvs is not None:
-        return np.asarray(spec.albedo, dtype=np.float64)
-    colour = spec.color
-    if colour is None and spec.albedo is not None:
-        colour = np.asarray(spec.albedo, dtype=np.float64).reshape(-1, 4).mean(axis=0)
-    if colour is None:
-        return None
-    return np.tile(np.asarray(colour, dtype=np.float64), (_PLAIN_SIZE, _PLAIN_SIZE, 1))
-
-
-def _scene_object(spec: ObjectSpec) -> SceneObject:
-    """The scene object of a spec: object-local control vertices, transform = matrix_world."""
-    matrix = np.asarray(spec.matrix_world, dtype=np.float64)
-    linear, translation = matrix[:3, :3], matrix[:3, 3]
-    if not np.isfinite(matrix).all() or np.linalg.cond(linear) > _MAX_CONDITION:
-        raise ValueError(
-            f"object {spec.name!r}: its transform is singular (a zero scale?), so its vertices "
-            "have no object-local coordinates; fix or apply its scale"
-        )
-    local = np.linalg.solve(linear, (np.asarray(spec.vertices) - translation).T).T
-    uvs, uv_faces = spec.uvs, spec.uv_faces
-    if uvs is not None and uv_faces is not None:
-        if uv_faces.size and (uv_faces.min() < 0 or uv_faces.max() >= len(uvs)):
-            raise MeshError(f"object {spec.name!r}: UV indices out of range 0..{len(uvs) - 1}")
-        if not np.isfinite(uvs).all():
-            raise MeshError(f"object {spec.name!r}: non-finite UV coordinates")
-    trainable = frozenset(spec.trainable)
-    albedo = None if "texture" in trainable else _fixed_albedo(spec)
-    if albedo is not None and uvs is None and albedo.shape[0] == _PLAIN_SIZE:
-        # One colour needs no atlas: every corner samples the same texel (xatlas on a large
-        # context mesh would cost seconds for nothing).
-        uvs, uv_faces = np.full((1, 2), 0.5), np.zeros((len(spec.faces), 3), dtype=np.int64)
-    return SceneObject(
-        spec.name,
-        local,
-        spec.faces,
-        uvs,
-        uv_faces,
-        albedo=albedo,
-        transform=matrix,
-        trainable=trainable,
-        prompt=spec.prompt,
-        level=spec.level,
-    )
-
-
-def scene_from_request(request: StartRequest) -> Scene:
-    """The scene of a start request, its objects in the request's order.
-
-    Raises ``ValueError`` (``MeshError`` among them) naming the object for bad input.
-    """
-    return Scene([_scene_object(spec) for spec in request.objects], request.prompt)
+# Input: the config of a start message (its objects come decoded and checked)
 
 
 def config_from_request(request: StartRequest) -> Config:
-    """``preset(request.preset, **request.config)`` with the preview's ``progress_every``.
+    """``preset(request.preset, **request.config)`` with the streaming's ``progress_every``.
 
-    Raises ``ValueError`` for unknown keys, bad values, and a bad preview.
+    Raises ``ValueError`` for unknown keys and bad values.
     """
-    for name in ("every", "maps_every", "maps_res"):
-        value = getattr(request.preview, name)
-        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-            raise ValueError(f"preview.{name} must be a positive integer, got {value!r}")
-    known = {f.name for f in dataclasses.fields(Config)}
-    unknown = set(request.config) - known
-    if unknown:
-        raise ValueError(f"unknown config keys: {sorted(unknown)}")
-    overrides = {**request.config, "progress_every": request.preview.every}
+    overrides = {**request.config, "progress_every": request.streaming.every}
     try:
         return preset(request.preset, **overrides)
     except TypeError as error:  # a value of the wrong type, e.g. a string for a number
@@ -207,7 +134,7 @@ def config_from_request(request: StartRequest) -> Config:
 
 
 # --------------------------------------------------------------------------------------------
-# Output: maps as preview pixels
+# Output: maps as streamed pixels
 
 
 def _area_weights(n_in: int, n_out: int) -> np.ndarray:
@@ -304,7 +231,7 @@ class Worker:
 
     def _states(
         self, objects: Sequence[ObjectResult], max_side: int | None, maps: bool
-    ) -> Iterator[ObjectState]:
+    ) -> Iterator[ObjectUpdate]:
         """The optimized objects' states; maps (downsampled to ``max_side``) if ``maps``."""
         for i in self.optimized:
             obj = objects[i]
@@ -314,7 +241,7 @@ class Worker:
                 if max_side is not None:
                     albedo, normal = (area_downsample(m, max_side) for m in (albedo, normal))
                 albedo, normal = messages.pixels_from_map(albedo), messages.pixels_from_map(normal)
-            yield ObjectState(i, obj.vertices, albedo, normal)
+            yield ObjectUpdate(i, obj.vertices, albedo, normal)
 
     def _send_topology(self, objects: Sequence[ObjectResult]) -> None:
         if not self.topology_sent:
@@ -328,18 +255,18 @@ class Worker:
         self, iteration: int, objects: Sequence[ObjectResult], maps: bool, full_size: bool = False
     ) -> None:
         """``topology`` if not sent yet, then an ``update``; with ``maps``, the maps at the
-        preview size (at full size with ``full_size``)."""
+        streaming size (at full size with ``full_size``)."""
         self._send_topology(objects)
-        max_side = None if full_size else self.request.preview.maps_res
+        max_side = None if full_size else self.request.streaming.maps_res
         self.send(
-            "update", *messages.encode_state(iteration, self._states(objects, max_side, maps))
+            "update", *messages.encode_update(iteration, self._states(objects, max_side, maps))
         )
         self.updates += 1
 
     def send_done(self, result: Result) -> None:
         """``done`` with full-resolution maps."""
         self._send_topology(result.objects)
-        fields, arrays = messages.encode_state(
+        fields, arrays = messages.encode_update(
             result.iterations, self._states(result.objects, None, True)
         )
         fields.update(stopped=bool(result.stopped), iterations=int(result.iterations))
@@ -351,7 +278,7 @@ class Worker:
         The state goes first: once Blender reads "iteration N", the state of iteration N has
         already arrived, so the progress it shows never runs ahead of the viewport.
         """
-        maps = self.updates % self.request.preview.maps_every == 0
+        maps = self.updates % self.request.streaming.maps_every == 0
         self.send_update(progress.iteration, progress.snapshot(), maps)
         self.send(
             "progress",
@@ -400,11 +327,11 @@ class Worker:
             return self.fail("input", f"the first message must be 'start', not {message.type!r}")
         try:
             self.request = messages.decode_start(message)
-            scene = scene_from_request(self.request)
+            scene = Scene(self.request.objects, self.request.prompt)
             config = config_from_request(self.request)
         except ValueError as error:  # ProtocolError and MeshError are ValueErrors
             return self.fail("input", str(error))
-        self.optimized = [i for i, spec in enumerate(self.request.objects) if spec.trainable]
+        self.optimized = [i for i, obj in enumerate(scene.objects) if not obj.frozen]
         log.info(
             "generating %r: %d iterations, %d of %d objects optimized",
             scene.prompt,

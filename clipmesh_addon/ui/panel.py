@@ -65,7 +65,7 @@ class CLIPMESH_PT_settings(_Sidebar, bpy.types.Panel):
         column.prop(settings, "camera_fov", index=1, text="Max")
         layout.prop(settings, "seed")
         layout.prop(settings, "device")
-        layout.prop(settings, "preview_every")
+        layout.prop(settings, "update_every")
 
 
 class CLIPMESH_PT_model(_Sidebar, bpy.types.Panel):

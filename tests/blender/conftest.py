@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from extension import load_extension, unload_extension
+from extension import ROOT, load_extension, unload_extension
 
 _EXIT_STATUS: list[int] = []
 
@@ -50,7 +50,7 @@ def extension(bpy, request):
     the module sets ``REGISTER = True``."""
     name = request.module.EXT_NAME
     register = getattr(request.module, "REGISTER", False)
-    module = load_extension(name)
+    module = load_extension(ROOT, name)
     if register:
         module.register()
     yield module

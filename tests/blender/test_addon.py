@@ -2,7 +2,8 @@
 
 These tests load the repository root as a package (the way Blender loads an extension) with the
 bpy module. The checks on what gets imported run in subprocesses, so that nothing this test
-session imported earlier can hide an import.
+session imported earlier can hide an import; the import graph read from the sources (no
+cycles, engine below add-on below operators) is tests/test_module_graph.py's.
 """
 
 import atexit
@@ -147,10 +148,11 @@ def test_blender_side_does_not_import_torch(bpy):
 
 def test_engine_geometry_imports_neither_torch_nor_bpy():
     # Blender's own Python has numpy but neither scipy nor torch: the template sphere, mesh
-    # validation and the worker messages must work there.
+    # validation, the worker messages and the worker's client end must work there.
     code = (
         "import sys\n"
         "import clipmesh, clipmesh.geometry, clipmesh.worker.messages\n"
+        "import clipmesh.worker.child, clipmesh.worker.process\n"
         "clipmesh.geometry.icosphere(); clipmesh.geometry.uv_sphere()\n"
         "clipmesh.geometry.validate_mesh\n"
         "print(sorted(m for m in ('torch', 'bpy', 'scipy') if m in sys.modules))\n"

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 from extension import ROOT
+from processes import is_alive, wait_dead
 
 # Not another test module's name, so that no two of them share (or delete) a module.
 EXT_NAME = "clipmesh_extension_dependencies_test"
@@ -34,11 +35,21 @@ def env_module(extension):
 
 @pytest.fixture(scope="module")
 def check(extension):
+    return importlib.import_module(EXT_NAME + ".clipmesh_addon.worker_check")
+
+
+@pytest.fixture(scope="module")
+def check_operator(extension):
     return importlib.import_module(EXT_NAME + ".operators.check_worker")
 
 
 @pytest.fixture(scope="module")
 def installer(extension):
+    return importlib.import_module(EXT_NAME + ".clipmesh_addon.install_job")
+
+
+@pytest.fixture(scope="module")
+def install_operator(extension):
     return importlib.import_module(EXT_NAME + ".operators.install_dependencies")
 
 
@@ -591,8 +602,70 @@ def test_check_asks_nvidia_smi_when_torch_has_no_cuda(
     assert result.message.endswith("\n" + result.cuda_problem)
 
 
+# Blender refuses INVOKE_DEFAULT without a UI, so invoke and modal run on stand-ins for the
+# operator, the window manager and the events, with the real preferences.
+
+
+class _WindowManager:
+    def __init__(self):
+        self.calls = []
+        self.windows = []
+
+    def progress_begin(self, low, high):
+        self.calls.append(("begin", low, high))
+
+    def progress_update(self, value):
+        self.calls.append(("update", value))
+
+    def progress_end(self):
+        self.calls.append(("end",))
+
+    def event_timer_add(self, step, window=None):
+        self.calls.append(("timer_add", step))
+        return "timer"
+
+    def event_timer_remove(self, timer):
+        self.calls.append(("timer_remove", timer))
+
+    def modal_handler_add(self, operator):
+        self.calls.append(("modal_handler_add",))
+
+
+class _Event:
+    def __init__(self, type, value="NOTHING"):
+        self.type, self.value = type, value
+
+
+def _fake_check_operator(check_operator):
+    cls = check_operator.CLIPMESH_OT_check_worker
+
+    class Operator:
+        _conclude, _end_feedback = cls._conclude, cls._end_feedback
+        execute, invoke, modal = cls.execute, cls.invoke, cls.modal
+        _timer = _job = None
+
+        def __init__(self):
+            self.reports = []
+
+        def report(self, kind, message):
+            self.reports.append((kind, message))
+
+    return Operator()
+
+
+SLOW_PROBE = """
+import json, time
+time.sleep({sleep!r})
+report = {{"python": "3.11.9", "platform": "darwin", "versions": {{"torch": "2.14.1"}},
+          "missing": {{}}, "devices": [{{"id": "cpu"}}]}}
+print({marker!r} + json.dumps(report), flush=True)
+"""
+
+
 @pytest.mark.blender
-def test_check_operator_warns_when_cuda_is_not_usable(bpy, prefs, check, monkeypatch):
+def test_check_operator_warns_when_cuda_is_not_usable(
+    bpy, prefs, check, check_operator, monkeypatch
+):
     problem = "CUDA not usable: driver 550.54, this torch needs 580 or later (CUDA 13.0): ..."
     results = {
         "cuda": check.CheckResult(True, f"Python 3.11; devices: cpu\n{problem}", {}, problem),
@@ -603,18 +676,10 @@ def test_check_operator_warns_when_cuda_is_not_usable(bpy, prefs, check, monkeyp
         preferences = bpy.context.preferences
         window = None
 
-    class Operator:
-        def __init__(self):
-            self.reports = []
-
-        def report(self, kind, message):
-            self.reports.append((kind, message))
-
     for name, kind in (("cuda", {"WARNING"}), ("fine", {"INFO"})):
         monkeypatch.setattr(check, "check_worker", lambda settings, r=results[name]: r)
-        operator = Operator()
-        execute = check.CLIPMESH_OT_check_worker.execute
-        assert execute(operator, Context) == {"FINISHED"}
+        operator = _fake_check_operator(check_operator)
+        assert operator.execute(Context) == {"FINISHED"}
         assert operator.reports == [(kind, results[name].message)]
         assert prefs.check_state == "OK" and prefs.check_summary == results[name].message
 
@@ -628,6 +693,57 @@ def test_check_operator_stores_the_outcome(bpy, prefs, bare_python, worker_pytho
     prefs.worker_python = worker_python
     assert bpy.ops.clipmesh.check_worker() == {"FINISHED"}
     assert prefs.check_state == "OK" and "devices: cpu" in prefs.check_summary
+
+
+@pytest.mark.blender
+@pytest.mark.skipif(sys.platform == "win32", reason="the fake python is a shebang script")
+def test_check_operator_runs_the_probe_off_the_ui_thread(
+    bpy, prefs, deps, check, check_operator, tmp_path
+):
+    class Context:
+        preferences = bpy.context.preferences
+        window_manager = _WindowManager()
+        window = None
+
+    sleep = 3.0
+    prefs.worker_python = _fake_tool(
+        tmp_path, "python", SLOW_PROBE.format(sleep=sleep, marker=deps.PROBE_MARKER)
+    )
+    operator, wm = _fake_check_operator(check_operator), Context.window_manager
+    started = time.monotonic()
+    assert operator.invoke(Context, _Event("LEFTMOUSE", "PRESS")) == {"RUNNING_MODAL"}
+    # invoke returned long before the probe could answer: it runs in a thread.
+    assert time.monotonic() - started < sleep / 2
+    assert check.running_check() is operator._job
+    assert not bpy.ops.clipmesh.check_worker.poll()
+    assert not bpy.ops.clipmesh.install_dependencies.poll()
+    assert operator.modal(Context, _Event("MOUSEMOVE")) == {"PASS_THROUGH"}
+    result = {"PASS_THROUGH"}
+    while result == {"PASS_THROUGH"}:
+        assert time.monotonic() - started < 30
+        time.sleep(0.05)
+        result = operator.modal(Context, _Event("TIMER"))
+    assert result == {"FINISHED"} and time.monotonic() - started >= sleep
+    assert prefs.check_state == "OK" and "torch 2.14.1" in prefs.check_summary
+    assert operator.reports == [({"INFO"}, prefs.check_summary)]
+    assert check.running_check() is None and bpy.ops.clipmesh.check_worker.poll()
+    names = [c[0] for c in wm.calls]
+    assert names[:3] == ["begin", "timer_add", "modal_handler_add"]
+    assert names[-2:] == ["timer_remove", "end"]
+    updates = [c[1] for c in wm.calls if c[0] == "update"]
+    assert updates and updates == sorted(updates) and updates[-1] < 100
+
+
+@pytest.mark.blender
+def test_a_check_that_fails_inside_still_ends(check, env_module, monkeypatch):
+    def broken(settings, timeout):
+        raise KeyError("report")
+
+    monkeypatch.setattr(check, "check_worker", broken)
+    job = check.start_check(_settings(env_module, sys.executable))
+    result = job.wait(10)
+    assert job.done and check.running_check() is None
+    assert not result.ok and "The check failed" in result.message and "report" in result.message
 
 
 # -- the installer -----------------------------------------------------------------------------
@@ -689,18 +805,6 @@ def _poll_until(job, done, timeout: float = 30.0):
         samples.append(job.progress)
         time.sleep(0.02)
     return samples
-
-
-def _alive(pid: int) -> bool:
-    stat = Path(f"/proc/{pid}/stat")
-    if stat.exists():
-        # A killed child that nobody reaped yet is a zombie: dead for our purpose.
-        return stat.read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    return True
 
 
 @pytest.mark.blender
@@ -778,16 +882,13 @@ def test_installer_cancel_kills_pip_and_what_it_started(deps, installer, tmp_pat
     job.start()
     _poll_until(job, lambda j: "Downloading the rest" in j.lines)
     pip_pid, child_pid = json.loads(fake.pids.read_text())
-    assert _alive(pip_pid) and _alive(child_pid)
+    assert is_alive(pip_pid) and is_alive(child_pid)
     started = time.monotonic()
     job.cancel()
     assert time.monotonic() - started < 5.0
     assert job.state == "CANCELLED" and job.poll() == "CANCELLED"
-    deadline = time.monotonic() + 5.0
-    while _alive(child_pid) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not _alive(pip_pid)
-    assert not _alive(child_pid)
+    assert not is_alive(pip_pid)
+    assert wait_dead(child_pid)
     assert log_path.read_text().splitlines()[-1] == "# cancelled"
 
 
@@ -856,38 +957,8 @@ def test_install_operator_names_the_driver_it_needs(bpy, prefs, tmp_path, monkey
     assert "driver" not in prefs.install_summary
 
 
-class _WindowManager:
-    def __init__(self):
-        self.calls = []
-        self.windows = []
-
-    def progress_begin(self, low, high):
-        self.calls.append(("begin", low, high))
-
-    def progress_update(self, value):
-        self.calls.append(("update", value))
-
-    def progress_end(self):
-        self.calls.append(("end",))
-
-    def event_timer_add(self, step, window=None):
-        self.calls.append(("timer_add", step))
-        return "timer"
-
-    def event_timer_remove(self, timer):
-        self.calls.append(("timer_remove", timer))
-
-    def modal_handler_add(self, operator):
-        self.calls.append(("modal_handler_add",))
-
-
-class _Event:
-    def __init__(self, type, value="NOTHING"):
-        self.type, self.value = type, value
-
-
-def _fake_operator(installer):
-    cls = installer.CLIPMESH_OT_install_dependencies
+def _fake_operator(install_operator):
+    cls = install_operator.CLIPMESH_OT_install_dependencies
 
     class Operator:
         _begin, _store, _finish = cls._begin, cls._store, cls._finish
@@ -904,9 +975,7 @@ def _fake_operator(installer):
 
 @pytest.mark.blender
 @pytest.mark.skipif(sys.platform == "win32", reason="the fake python is a shebang script")
-def test_install_operator_modal(bpy, prefs, installer, tmp_path):
-    # Blender refuses INVOKE_DEFAULT without a UI, so invoke and modal run on a stand-in
-    # operator and context, with the real preferences.
+def test_install_operator_modal(bpy, prefs, installer, install_operator, tmp_path):
     class Context:
         preferences = bpy.context.preferences
         window_manager = _WindowManager()
@@ -914,7 +983,7 @@ def test_install_operator_modal(bpy, prefs, installer, tmp_path):
 
     fake = Fake(tmp_path / "fake-ok", "ok")
     prefs.worker_python = fake.python
-    operator, wm = _fake_operator(installer), Context.window_manager
+    operator, wm = _fake_operator(install_operator), Context.window_manager
     assert operator.invoke(Context, _Event("LEFTMOUSE", "PRESS")) == {"RUNNING_MODAL"}
     assert installer.is_installing() and prefs.install_state == "RUNNING"
     assert not bpy.ops.clipmesh.install_dependencies.poll()
@@ -938,7 +1007,7 @@ def test_install_operator_modal(bpy, prefs, installer, tmp_path):
     # Esc kills pip.
     hanging = Fake(tmp_path / "fake-hang", "hang")
     prefs.worker_python = hanging.python
-    operator = _fake_operator(installer)
+    operator = _fake_operator(install_operator)
     assert operator.invoke(Context, _Event("LEFTMOUSE", "PRESS")) == {"RUNNING_MODAL"}
     deadline = time.monotonic() + 30
     while not hanging.pids.exists() or "Downloading the rest" not in prefs.install_log:
@@ -947,14 +1016,14 @@ def test_install_operator_modal(bpy, prefs, installer, tmp_path):
         assert operator.modal(Context, _Event("TIMER")) == {"PASS_THROUGH"}
     pip_pid, _ = json.loads(hanging.pids.read_text())
     assert operator.modal(Context, _Event("ESC", "PRESS")) == {"CANCELLED"}
-    assert not _alive(pip_pid)
+    assert not is_alive(pip_pid)
     assert prefs.install_state == "CANCELLED" and not installer.is_installing()
     assert operator.reports[-1][0] == {"WARNING"}
 
 
 @pytest.mark.blender
 @pytest.mark.skipif(sys.platform == "win32", reason="the fake python is a shebang script")
-def test_cancel_install_on_unregister_kills_pip(bpy, prefs, installer, tmp_path):
+def test_cancel_install_on_unregister_kills_pip(bpy, prefs, installer, install_operator, tmp_path):
     class Context:
         preferences = bpy.context.preferences
         window_manager = _WindowManager()
@@ -962,7 +1031,7 @@ def test_cancel_install_on_unregister_kills_pip(bpy, prefs, installer, tmp_path)
 
     hanging = Fake(tmp_path / "fake-hang", "hang")
     prefs.worker_python = hanging.python
-    operator = _fake_operator(installer)
+    operator = _fake_operator(install_operator)
     assert operator.invoke(Context, _Event("NONE")) == {"RUNNING_MODAL"}
     deadline = time.monotonic() + 30
     while not hanging.pids.exists():
@@ -971,4 +1040,4 @@ def test_cancel_install_on_unregister_kills_pip(bpy, prefs, installer, tmp_path)
         operator.modal(Context, _Event("TIMER"))
     pip_pid, _ = json.loads(hanging.pids.read_text())
     installer.cancel_install()
-    assert not installer.is_installing() and not _alive(pip_pid)
+    assert not installer.is_installing() and not is_alive(pip_pid)

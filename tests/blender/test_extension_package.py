@@ -6,6 +6,10 @@ worker's interpreter imports the whole engine from it.
 Blender's command-line tool (``blender_ext.py``) comes from the bpy module running the tests
 (``bpy/4.2/scripts/...`` or ``bpy/5.0/scripts/...``), so every Blender the manifest promises
 checks its own build and install. The manifest itself is validated in test_addon.py.
+
+The zip ships no development code (benchmarks, tests, the GPU check, evaluation, training), and
+leaving a folder out can never break what ships: every import of every module in the zip,
+read with ``ast`` (tests/module_graph.py), resolves inside the zip or outside the project.
 """
 
 import json
@@ -14,10 +18,11 @@ import subprocess
 import sys
 import tomllib
 import zipfile
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import pytest
-from extension import LOAD_EXTENSION, ROOT, blender_scripts
+from extension import ROOT, blender_scripts, loader_source
+from module_graph import SourceTree, python_files
 
 MANIFEST = tomllib.loads((ROOT / "blender_manifest.toml").read_text(encoding="utf-8"))
 # The folders Blender and the worker need: the Blender side, its operators, the engine (the
@@ -43,6 +48,13 @@ DEVELOPMENT = {
     "dist",
     "clipmesh.egg-info",
 }
+# Folders of the shipped packages that hold development code, left out by the manifest.
+DEVELOPMENT_FOLDERS = (
+    "clipmesh/bench",
+    "clipmesh/device_check",
+    "clipmesh/eval",
+    "clipmesh/training",
+)
 # Blender names an installed extension's package bl_ext.<repository>.<id>; "user_default" is the
 # repository a user's own installs go to.
 REPOSITORY = "user_default"
@@ -61,16 +73,21 @@ def _blender_ext(*args: str | Path) -> subprocess.CompletedProcess:
     )
 
 
+def _is_development(name: str) -> bool:
+    """Whether the zip name ``name`` lies in one of the DEVELOPMENT_FOLDERS."""
+    return any(name.startswith(folder + "/") for folder in DEVELOPMENT_FOLDERS)
+
+
 def _source_files(folder: str) -> set[str]:
-    """The files under ROOT/folder as zip names, less Python caches and hidden files (the
-    manifest excludes both)."""
+    """The files under ROOT/folder as zip names, less Python caches, hidden files and the
+    development folders (the manifest excludes all three)."""
     names = set()
     for path in (ROOT / folder).rglob("*"):
         parts = path.relative_to(ROOT).parts
         if path.is_file() and "__pycache__" not in parts and path.suffix != ".pyc":
             if not any(part.startswith(".") for part in parts):
                 names.add("/".join(parts))
-    return names
+    return {name for name in names if not _is_development(name)}
 
 
 @pytest.fixture(scope="module")
@@ -136,6 +153,40 @@ def test_zip_ships_every_file_of_each_package(zip_names, folder):
 
 
 @pytest.mark.blender
+def test_zip_holds_no_benchmark_test_or_device_check_code(zip_names):
+    development = sorted(name for name in zip_names if _is_development(name))
+    assert not development, development
+    tests = sorted(
+        name
+        for name in zip_names
+        if PurePosixPath(name).match("test_*.py") or PurePosixPath(name).name == "conftest.py"
+    )
+    assert not tests, tests
+    benchmarks = sorted(
+        name for name in zip_names if name.endswith(".py") and "bench" in name.lower()
+    )
+    assert not benchmarks, benchmarks
+
+
+@pytest.mark.blender
+def test_every_import_in_the_zip_resolves_inside_it(built_zip):
+    # An import of any of the checkout's own modules (clipmesh..., tests, tools, the scripts'
+    # neighbours) must find it, or the name it takes, in the zip; anything else is the standard
+    # library or third-party (bpy, numpy, torch).
+    checkout = python_files(ROOT, [p.name for p in ROOT.iterdir() if not p.name.startswith(".")])
+    with zipfile.ZipFile(built_zip) as archive:
+        files = {
+            name: archive.read(name).decode("utf-8")
+            for name in archive.namelist()
+            if name.endswith(".py")
+        }
+    tree = SourceTree(files, own_paths=checkout)
+    assert "clipmesh_addon.session" in tree.modules and "clipmesh.worker.run" in tree.modules
+    unresolved = [str(found) for found in tree.unresolved()]
+    assert not unresolved, unresolved
+
+
+@pytest.mark.blender
 def test_blender_validates_the_manifest():
     # Without --valid-tags the command-line tool skips the tag check; Blender's own
     # `blender --command extension validate` uses this list.
@@ -166,17 +217,19 @@ def test_install_files_unpacks_the_zip_into_the_user_repository(installed, zip_n
 @pytest.mark.blender
 def test_installed_extension_registers_from_its_own_folder(installed, tmp_path):
     # A fresh, isolated interpreter (-I: neither the working directory nor PYTHONPATH on
-    # sys.path) loads the package under the name Blender gives it; every module of it, and every
-    # engine module it imports, must come from the installed folder and none from the checkout.
+    # sys.path) loads the package under the name Blender gives it, with the installed copy's own
+    # loader; every module of it, and every engine module it imports, must come from the
+    # installed folder and none from the checkout.
     name = f"bl_ext.{REPOSITORY}.{MANIFEST['id']}"
-    code = LOAD_EXTENSION + (
+    code = loader_source(installed / "scripts") + (
         "import json, bpy\n"
         "ext = load_extension(sys.argv[1], sys.argv[2])\n"
         "ext.register()\n"
         "registered = hasattr(bpy.types.Scene, 'clipmesh')\n"
         "ext.unregister()\n"
         "files = {n: getattr(m, '__file__', None) for n, m in sys.modules.items()\n"
-        "         if n.split('.')[0] in ('clipmesh', 'clipmesh_addon', 'operators')\n"
+        "         if n.split('.')[0] in ('clipmesh', 'clipmesh_addon', 'operators',\n"
+        "                                'extension_loader')\n"
         "         or n.startswith(sys.argv[2])}\n"
         "print(json.dumps({'registered': registered, 'files': files}))\n"
     )
@@ -193,6 +246,7 @@ def test_installed_extension_registers_from_its_own_folder(installed, tmp_path):
     assert report["registered"]
     files = report["files"]
     assert f"{name}.clipmesh_addon" in files and f"{name}.operators" in files
+    assert "extension_loader" in files
     outside = {n: f for n, f in files.items() if f is None or not Path(f).is_relative_to(installed)}
     assert not outside, outside
 

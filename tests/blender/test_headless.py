@@ -40,7 +40,7 @@ def _generate(scene_file, tiny_model, worker_python, tmp_path, *extra):
         "--scene", str(scene_file),
         "--prompt", "a red ball",
         "--iterations", "4", "--batch", "2", "--render-res", "32", "--texture-res", "16",
-        "--preview-every", "2", "--device", "cpu",
+        "--update-every", "2", "--device", "cpu",
         "--clip", tiny_model,
         "--python", worker_python,
         "--offline",

@@ -70,10 +70,10 @@ def test_choosing_a_preset_fills_in_the_schedule_and_cameras(settings, name):
 
 
 def test_the_offline_preset_runs_the_shipped_model_at_its_framing(settings, extension):
-    session = importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
+    scene_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_objects")
     config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
     settings.preset = "offline"
-    name, overrides = session.config_overrides(settings)
+    name, overrides = scene_objects.config_overrides(settings)
     built = config.preset(name, **overrides)
     reference = config.preset("offline")
     assert built.clip_models == (("offline-shapes", None),)
@@ -88,32 +88,32 @@ def test_the_offline_preset_runs_the_shipped_model_at_its_framing(settings, exte
 
 
 def test_start_config_is_a_valid_engine_config(settings, extension):
-    session = importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
+    scene_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_objects")
     config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
     settings.preset = "standard"
     settings.iterations = 123
     settings.clip_model, settings.clip_tag = "ViT-L-14", ""
-    name, overrides = session.config_overrides(settings)
+    name, overrides = scene_objects.config_overrides(settings)
     built = config.preset(name, **overrides)
     assert built.iterations == 123 and built.level == _preset("standard")["level"]
     assert built.clip_models == (("ViT-L-14", None),)
     assert built.prior_weight == 0.0  # the prior is off until switched on
     settings.use_prior, settings.prior_checkpoint = True, "/tmp/prior.pt"
-    name, overrides = session.config_overrides(settings)
+    name, overrides = scene_objects.config_overrides(settings)
     built = config.preset(name, **overrides)
     assert built.prior_weight == pytest.approx(0.33) and built.prior_checkpoint == "/tmp/prior.pt"
 
 
 def test_start_config_carries_the_camera_framing(settings, extension):
-    session = importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
+    scene_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_objects")
     config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
     settings.camera_distance, settings.camera_fov = (2.5, 4.0), (20.0, 45.0)
-    name, overrides = session.config_overrides(settings)
+    name, overrides = scene_objects.config_overrides(settings)
     assert overrides["distance"] == [2.5, 4.0] and overrides["fov_deg"] == [20.0, 45.0]
     built = config.preset(name, **overrides)
     assert built.distance == (2.5, 4.0) and built.fov_deg == (20.0, 45.0)
     settings.camera_distance = (6.0, 3.0)  # typed the wrong way round: still a (min, max) range
-    assert session.config_overrides(settings)[1]["distance"] == [3.0, 6.0]
+    assert scene_objects.config_overrides(settings)[1]["distance"] == [3.0, 6.0]
 
 
 class _Layout:

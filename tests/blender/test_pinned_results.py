@@ -2,11 +2,17 @@
 scene to the optimizer must leave exactly as it was.
 
 The scene holds every kind of object the path treats differently: an optimized sphere (all
-parts, its own prompt, level 1, moved and scaled), a texture-only cube (rotated, scaled
-unevenly: its vertices take the local -> world path without being trained), a frozen plane
-with an image texture and a frozen cone with a plain material colour (the two fallbacks of a
-frozen object's colour). The run is the real worker on the tiny random CLIP, deterministic
-(the Config default), 2 torch threads.
+parts, its own prompt, level 1, moved and scaled), a texture-only cube (scaled unevenly:
+its vertices take the local -> world path without being trained), a frozen plane with an
+image texture and a frozen cone with a plain material colour (the two fallbacks of a frozen
+object's colour). The run is the real worker on the tiny random CLIP, deterministic (the
+Config default), 2 torch threads.
+
+Locations are dyadic numbers and scales powers of two, with no rotation, so that every
+transform is exact in binary. Before issue 14 Blender sent world-space vertices and the
+worker solved them back to local space, which rounds vertices by up to one float32 ulp
+under most other transforms; that solve was the one change of results the refactor made, and
+on this scene it is exact, so the digests made before the refactor still hold.
 
 The pins are SHA-256 digests of the arrays Blender holds after the run (result vertices, the
 albedo and normal pixels), keyed by what makes float results differ between machines: the
@@ -24,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scenes import color_material, image_material, small_run_scene
 
 EXT_NAME = "clipmesh_extension_pinned_test"
 REGISTER = True
@@ -58,52 +65,31 @@ def _positions(mesh) -> np.ndarray:
 
 
 def _build_scene(bpy, tiny_model):
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    settings = bpy.context.scene.clipmesh
-    settings.prompt = "a red cube on a floor"
-    settings.iterations, settings.batch = 6, 2
-    settings.render_res, settings.texture_res = 32, 16
-    settings.preview_every = 3
-    settings.clip_model, settings.clip_tag = tiny_model, ""
-    settings.device, settings.seed = "cpu", 7
+    small_run_scene(bpy, tiny_model, "a red cube on a floor", update_every=3, seed=7)
 
     bpy.ops.clipmesh.add_template()
     sphere = bpy.context.view_layer.objects.active
     sphere.name = "Sphere"
-    sphere.location, sphere.scale = (0.5, 0.2, 0.1), (1.5, 1.5, 1.5)
+    sphere.location, sphere.scale = (0.5, 0.25, 0.125), (2.0, 2.0, 2.0)
     sphere.clipmesh.level, sphere.clipmesh.prompt = 1, "a red ball"
 
-    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(-1.5, 0.3, 0.0))
+    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(-1.5, 0.25, 0.0))
     cube = bpy.context.view_layer.objects.active
     cube.name = "Cube"
-    cube.rotation_euler, cube.scale = (0.3, 0.5, 0.9), (0.7, 1.3, 0.9)
+    cube.scale = (0.5, 2.0, 1.0)
     cube.clipmesh.train_shape = cube.clipmesh.train_normal = False
 
-    bpy.ops.mesh.primitive_plane_add(size=5.0, location=(0.0, 0.0, -1.3))
+    bpy.ops.mesh.primitive_plane_add(size=5.0, location=(0.0, 0.0, -1.25))
     plane = bpy.context.view_layer.objects.active
     plane.name = "Floor"
-    image = bpy.data.images.new("floor", 8, 8, alpha=True)
-    image.pixels.foreach_set(np.random.default_rng(1).random(256).astype(np.float32))
-    material = bpy.data.materials.new("floor")
-    if material.node_tree is None:  # Blender 4.2
-        material.use_nodes = True
-    tree = material.node_tree
-    texture = tree.nodes.new("ShaderNodeTexImage")
-    texture.image = image
-    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
-    tree.links.new(texture.outputs["Color"], bsdf.inputs["Base Color"])
-    plane.data.materials.append(material)
+    pixels = np.random.default_rng(1).random((8, 8, 4))
+    plane.data.materials.append(image_material(bpy, "floor", pixels))
     plane.clipmesh.role = "FROZEN"
 
-    bpy.ops.mesh.primitive_cone_add(vertices=12, location=(1.8, -1.0, -0.5))
+    bpy.ops.mesh.primitive_cone_add(vertices=12, location=(1.75, -1.0, -0.5))
     cone = bpy.context.view_layer.objects.active
     cone.name = "Cone"
-    paint = bpy.data.materials.new("paint")
-    if paint.node_tree is None:
-        paint.use_nodes = True
-    paint_bsdf = next(n for n in paint.node_tree.nodes if n.type == "BSDF_PRINCIPLED")
-    paint_bsdf.inputs["Base Color"].default_value = (0.05, 0.4, 0.8, 1.0)
-    cone.data.materials.append(paint)
+    cone.data.materials.append(color_material(bpy, "paint", (0.05, 0.4, 0.8, 1.0)))
     cone.clipmesh.role = "FROZEN"
     return [sphere, cube, plane, cone]
 

@@ -10,6 +10,7 @@ import json
 import os
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -89,12 +90,8 @@ class _Layout:
         self.calls.append(("label", text, icon))
 
 
-@pytest.mark.blender
-def test_draw_shows_settings_buttons_and_the_last_results(bpy, prefs, prefs_module, user_dir):
-    prefs.check_state, prefs.check_summary = "ERROR", "The worker's Python lacks torch"
-    prefs.install_state = "RUNNING"  # saved by a Blender that quit mid-install
-    prefs.install_summary = "Step 2 of 2"
-    prefs.install_log = "Collecting torch==2.14.1\nDownloading torch (900 MB)"
+def _draw(bpy, prefs, prefs_module) -> list:
+    """The layout calls of the preferences' draw(), on a stand-in holding prefs' values."""
     calls = []
 
     class Fake:
@@ -103,6 +100,16 @@ def test_draw_shows_settings_buttons_and_the_last_results(bpy, prefs, prefs_modu
     for name in prefs.bl_rna.properties.keys():
         setattr(Fake, name, getattr(prefs, name))
     prefs_module.CLIPMESH_AddonPreferences.draw(Fake, bpy.context)
+    return calls
+
+
+@pytest.mark.blender
+def test_draw_shows_settings_buttons_and_the_last_results(bpy, prefs, prefs_module, user_dir):
+    prefs.check_state, prefs.check_summary = "ERROR", "The worker's Python lacks torch"
+    prefs.install_state = "RUNNING"  # saved by a Blender that quit mid-install
+    prefs.install_summary = "Step 2 of 2"
+    prefs.install_log = "Collecting torch==2.14.1\nDownloading torch (900 MB)"
+    calls = _draw(bpy, prefs, prefs_module)
     props = [c[1] for c in calls if c[0] == "prop"]
     assert props == ["worker_python", "cache_dir", "offline"]
     operators = [c[1] for c in calls if c[0] == "operator"]
@@ -119,9 +126,24 @@ def test_draw_shows_settings_buttons_and_the_last_results(bpy, prefs, prefs_modu
 
 
 @pytest.mark.blender
-def test_worker_settings_defaults_without_preferences(bpy, extension, env_module, user_dir):
-    assert bpy.context.preferences.addons.get(EXT_NAME) is None
-    settings = env_module.worker_settings(bpy.context)
+def test_draw_shows_a_check_that_is_running(bpy, prefs, prefs_module, monkeypatch):
+    prefs.check_state, prefs.check_summary = "OK", "Python 3.11; torch 2.14.1; devices: cpu"
+    running = types.SimpleNamespace(settings=types.SimpleNamespace(python="/py/bin/python3"))
+    running.elapsed = 12.3
+    monkeypatch.setattr(prefs_module, "running_check", lambda: running)
+    calls = _draw(bpy, prefs, prefs_module)
+    labels = {c[1]: c[2] for c in calls if c[0] == "label"}
+    # The running check, not the last one's outcome, which it is about to replace.
+    assert labels["Checking /py/bin/python3 (12 s)..."] == "SORTTIME"
+    assert prefs.check_summary not in labels
+
+
+@pytest.mark.blender
+def test_worker_settings_defaults_without_preferences(
+    bpy, extension, prefs_module, env_module, user_dir
+):
+    assert prefs_module.get_preferences(bpy.context) is None
+    settings = env_module.worker_settings(None)
     assert settings == env_module.WorkerSettings(
         python=sys.executable,
         cache_dir="",
@@ -136,7 +158,7 @@ def test_worker_settings_from_preferences(bpy, prefs, env_module, user_dir, tmp_
     prefs.worker_python = str(other_python)
     prefs.cache_dir = str(tmp_path / "hf")
     prefs.offline = True
-    settings = env_module.worker_settings(bpy.context)
+    settings = env_module.worker_settings(prefs)
     assert settings.python == str(other_python)
     assert settings.cache_dir == str(tmp_path / "hf")
     assert settings.offline is True
@@ -148,7 +170,17 @@ def test_worker_settings_from_preferences(bpy, prefs, env_module, user_dir, tmp_
     assert env_module.site_packages_dir(str(tmp_path / "python")) != site
     # Empty again: Blender's own Python and its folder.
     prefs.worker_python = "  "
-    assert env_module.worker_settings(bpy.context).python == sys.executable
+    assert env_module.worker_settings(prefs).python == sys.executable
+
+
+@pytest.mark.blender
+def test_worker_settings_of_any_object_with_the_fields(env_module, user_dir):
+    # A function of its argument: no add-on state, so a script or a test may pass its own.
+    given = types.SimpleNamespace(worker_python=" ~/py/bin/python3 ", cache_dir="~/hf", offline=1)
+    settings = env_module.worker_settings(given)
+    assert settings.python == os.path.expanduser("~/py/bin/python3")
+    assert settings.cache_dir == os.path.expanduser("~/hf") and settings.offline is True
+    assert Path(settings.site_packages) == env_module.site_packages_dir(settings.python)
 
 
 @pytest.mark.blender

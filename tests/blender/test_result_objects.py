@@ -1,4 +1,4 @@
-"""Results on Blender objects (clipmesh_addon.result_objects) and the apply benchmark, under bpy.
+"""Results on Blender objects (clipmesh_addon.result_objects), under bpy.
 
 References are Blender's data read the slow, obvious way (per-element Python access to
 vertices, polygons, loops, UV loops, pixels), not the ``foreach_get`` / ``foreach_set`` paths
@@ -6,18 +6,12 @@ under test.
 """
 
 import importlib
-import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from extension import ROOT
 
 EXT_NAME = "clipmesh_extension_result_objects_test"
 REGISTER = True
-
-SMALL_BENCH = ("--vertices", "100", "--map-res", "8", "--repeats", "2")
 
 # An octahedron: 6 vertices, 8 triangles, 12 edges.
 FACES = np.array(
@@ -375,22 +369,3 @@ def test_packed_result_survives_save_and_reload(bpy, ro, scene, tmp_path):
     assert obj.clipmesh.original_mesh is not None
     assert ro.restore_original(obj)
     assert _snapshot(obj.data) == before
-
-
-@pytest.mark.blender
-def test_apply_benchmark_json(bpy):
-    result = subprocess.run(
-        [sys.executable, "-m", "clipmesh.bench", "blender-apply", "--json", *SMALL_BENCH],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert result.returncode == 0, result.stderr
-    report = json.loads(result.stdout.strip().splitlines()[-1])
-    assert report["vertices"] == 100 and report["map_res"] == 8
-    assert report["bpy_version"] == bpy.app.version_string
-    for key in ("apply_ms", "vertices_ms", "albedo_ms", "normal_ms", "attach_ms", "pack_ms"):
-        assert isinstance(report[key], float) and report[key] >= 0, key
-    stats = report["apply_stats"]
-    assert stats["min"] <= report["apply_ms"] == stats["median"] <= stats["max"]

@@ -66,10 +66,9 @@ def test_evaluated_mesh_in_world_space(bpy, sa, scene, modifier):
     assert len(evaluated.data.vertices) > 8  # the modifier really ran
     assert arrays.vertices.shape == (len(evaluated.data.vertices), 3)
     assert arrays.vertices.dtype == np.float64 and arrays.triangles.dtype == np.int64
-    np.testing.assert_allclose(arrays.vertices, np.array(ref_co), atol=1e-5)
-    np.testing.assert_allclose(
-        arrays.local_vertices, [tuple(v.co) for v in evaluated.data.vertices], atol=1e-6
-    )
+    # Local space exactly as Blender stores it (float32 values), world space by the matrix.
+    np.testing.assert_array_equal(arrays.vertices, [tuple(v.co) for v in evaluated.data.vertices])
+    np.testing.assert_allclose(arrays.world_vertices(), np.array(ref_co), atol=1e-5)
     np.testing.assert_allclose(arrays.matrix_world, np.array(obj.matrix_world), atol=1e-6)
     assert arrays.name == obj.name
     # The active UV map survives the modifier, one UV per triangle corner.
@@ -235,7 +234,7 @@ def test_add_template_operator(bpy, extension, scene):
         np.testing.assert_allclose(
             arrays.uvs[arrays.uv_faces], sphere.uvs[sphere.uv_faces], atol=1e-6
         )
-        np.testing.assert_allclose(arrays.local_vertices, sphere.vertices, atol=1e-6)
+        np.testing.assert_allclose(arrays.vertices, sphere.vertices, atol=1e-6)
         assert bpy.ops.ed.undo_push(message="after template") == {"FINISHED"}
     finally:
         extension.unregister()

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scenes import image_material, small_run_scene
 
 EXT_NAME = "clipmesh_extension_session_test"
 REGISTER = True
@@ -38,15 +39,7 @@ def worker(extension, worker_python):
 @pytest.fixture
 def scene(bpy, extension, tiny_model):
     """A fresh scene with the run's settings at test size."""
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    settings = bpy.context.scene.clipmesh
-    settings.prompt = "a red cube"
-    settings.iterations, settings.batch = 6, 2
-    settings.render_res, settings.texture_res = 32, 16
-    settings.preview_every = 2
-    settings.clip_model, settings.clip_tag = tiny_model, ""
-    settings.device = "cpu"
-    yield bpy.context.scene
+    yield small_run_scene(bpy, tiny_model, "a red cube", update_every=2)
     session = importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
     session.shutdown()
 
@@ -64,18 +57,8 @@ def _textured_plane(bpy):
     bpy.ops.mesh.primitive_plane_add(size=4.0, location=(0.0, 0.0, -1.2))
     plane = bpy.context.view_layer.objects.active
     plane.name = "Floor"
-    image = bpy.data.images.new("floor", 8, 8, alpha=True)
-    rng = np.random.default_rng(1)
-    image.pixels.foreach_set(rng.random(8 * 8 * 4).astype(np.float32))
-    material = bpy.data.materials.new("floor")
-    if material.node_tree is None:  # Blender 4.2; 5.0 always has one (and deprecates use_nodes)
-        material.use_nodes = True
-    tree = material.node_tree
-    tex = tree.nodes.new("ShaderNodeTexImage")
-    tex.image = image
-    bsdf = next(n for n in tree.nodes if n.type == "BSDF_PRINCIPLED")
-    tree.links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
-    plane.data.materials.append(material)
+    pixels = np.random.default_rng(1).random((8, 8, 4))
+    plane.data.materials.append(image_material(bpy, "floor", pixels))
     plane.clipmesh.role = "FROZEN"
     return plane
 
@@ -188,7 +171,8 @@ def test_the_start_message_carries_the_camera_framing(bpy, extension, session_mo
     settings.prompt, settings.preset = "a red cube", "offline"
     settings.camera_fov = (25.0, 50.0)
     sphere = _sphere(bpy, level=0)
-    request = session_module.start_request(bpy.context, [sphere])
+    scene_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_objects")
+    request = scene_objects.start_request(bpy.context, [sphere])
     assert request.preset == "offline"
     assert request.config["distance"] == list(config.PRESETS["offline"]["distance"])
     assert request.config["fov_deg"] == [25.0, 50.0]
@@ -202,7 +186,7 @@ def test_the_start_message_carries_the_camera_framing(bpy, extension, session_mo
 
 
 def test_stop_mid_run_keeps_the_partial_result(bpy, scene, session_module, worker):
-    scene.clipmesh.iterations, scene.clipmesh.preview_every = 400, 1
+    scene.clipmesh.iterations, scene.clipmesh.update_every = 400, 1
     sphere = _sphere(bpy, level=0)
     original = sphere.data
     session = session_module.Session.start(bpy.context, [sphere], worker)
@@ -221,7 +205,7 @@ def test_stop_mid_run_keeps_the_partial_result(bpy, scene, session_module, worke
 def test_killed_worker_is_reported_and_the_scene_stays_consistent(
     bpy, scene, session_module, worker
 ):
-    scene.clipmesh.iterations, scene.clipmesh.preview_every = 400, 1
+    scene.clipmesh.iterations, scene.clipmesh.update_every = 400, 1
     sphere, plane = _sphere(bpy, level=0), _textured_plane(bpy)
     original, before_plane = sphere.data, _mesh_state(plane.data)
     session = session_module.Session.start(bpy.context, [sphere, plane], worker)

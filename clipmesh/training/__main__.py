@@ -1,4 +1,4 @@
-"""``python -m clipmesh.prior train``: train a diffusion prior on paired CLIP embeddings.
+"""``python -m clipmesh.training prior``: train a diffusion prior on paired CLIP embeddings.
 
 Errors in the input (missing files, mismatched rows or widths, a --resume without a checkpoint
 or with one of another run) are reported in one line and exit with status 2, no traceback. On
@@ -15,19 +15,19 @@ from dataclasses import fields
 from pathlib import Path
 
 from ..optim.checkpoint import CheckpointError
-from .train import PriorTrainingError, TrainSettings, train_prior
+from .prior import PriorTrainingError, TrainSettings, train_prior
 
-log = logging.getLogger("clipmesh.prior")
+log = logging.getLogger("clipmesh.training")
 
 
 def _parser() -> argparse.ArgumentParser:
     defaults = TrainSettings()
-    parser = argparse.ArgumentParser(prog="python -m clipmesh.prior", description=__doc__)
+    parser = argparse.ArgumentParser(prog="python -m clipmesh.training", description=__doc__)
     parser.add_argument("-q", "--quiet", action="store_true", help="only print errors")
     sub = parser.add_subparsers(dest="command", required=True)
     train = sub.add_parser(
-        "train",
-        help="train a prior",
+        "prior",
+        help="train a diffusion prior",
         description="Train a diffusion prior; the checkpoint is OUT/prior.pt.",
     )
     train.add_argument("--text-emb", type=Path, required=True, help="[N, d] .npy of text embeds")

@@ -1,9 +1,15 @@
-"""How long applying one worker ``update`` takes on Blender's main thread (bpy and numpy only).
+"""How long applying one worker ``update`` takes on Blender's main thread; prints one JSON object.
 
-:func:`measure` builds a result object the way a run does (``result_objects``: a new mesh with
-the rendered topology, the result material and its two images) and times writing one update
-onto it: the vertex positions and both maps. ``clipmesh.bench.blender_apply`` runs it in a
-fresh interpreter (``python -m clipmesh.bench blender-apply --json``).
+    .venv/bin/python tools/bench_blender_apply.py [--vertices 40000] [--map-res 1024] [--repeats 20]
+    blender --background --python tools/bench_blender_apply.py -- [same options]
+
+Loads the repository as an extension package with the extension's own loader
+(``scripts/extension_loader.py``), registers it, builds a result object the way a run does
+(``clipmesh_addon.result_objects``: a new mesh with the rendered topology, the result material
+and its two images) and times writing one update onto it: the vertex positions and both maps.
+Any interpreter with the bpy module runs it (the .venv's bpy 5.0, the 4.2 environment's, or
+Blender itself); it needs bpy and numpy only. A benchmark, not part of the extension: the
+extension zip leaves tools/ out.
 
 Only the main-thread cost is measured: the viewport's GPU upload of the changed mesh and
 images happens at the next redraw, not here.
@@ -11,17 +17,35 @@ images happens at the next redraw, not here.
 
 from __future__ import annotations
 
+import argparse
+import importlib
+import json
 import math
 import statistics
+import sys
 import time
+from pathlib import Path
+from types import ModuleType
 
-import bpy
 import numpy as np
 
-from . import result_objects as ro
+try:
+    import bpy
+except ModuleNotFoundError as missing:
+    raise SystemExit(
+        f"error: this benchmark needs the bpy module, which {sys.executable} lacks; run it with "
+        "the project's environment (.venv/bin/python, bpy from the test extras), Blender's "
+        "--python, or an interpreter with the bpy wheel matching your Blender"
+    ) from missing
 
-__all__ = ["grid_mesh", "measure"]
+_SCRIPTS = str(Path(__file__).resolve().parents[1] / "scripts")
+if _SCRIPTS not in sys.path:
+    sys.path.insert(0, _SCRIPTS)
 
+import extension_loader  # noqa: E402
+
+# Any name but the engine's "clipmesh" (Blender itself uses "bl_ext.<repo>.clipmesh").
+PACKAGE = "clipmesh_apply_benchmark"
 # The per-update budget of the viewport preview (DESIGN: updates applied from a timer).
 BUDGET_MS = 15.0
 
@@ -55,14 +79,16 @@ def _stats(samples: list[float]) -> dict:
     }
 
 
-def measure(vertices: int = 40000, map_res: int = 1024, repeats: int = 20, seed: int = 0) -> dict:
+def measure(
+    ro: ModuleType, vertices: int = 40000, map_res: int = 1024, repeats: int = 20, seed: int = 0
+) -> dict:
     """Time applying one update (``set_vertices`` + two ``set_pixels``) in the current bpy.
 
-    Needs the extension registered (``Object.clipmesh``). Builds a grid mesh of about
-    ``vertices`` vertices (the nearest square) and ``map_res``^2 albedo and normal maps, applies
-    ``repeats`` updates cycling through three precomputed states (after one warm-up), and
-    removes everything it made. For comparison, in the same run: the same positions through
-    ``vertices.foreach_set("co")``, and the albedo written into a float image.
+    ``ro`` is the registered extension's ``clipmesh_addon.result_objects``. Builds a grid mesh
+    of about ``vertices`` vertices (the nearest square) and ``map_res``^2 albedo and normal maps,
+    applies ``repeats`` updates cycling through three precomputed states (after one warm-up),
+    and removes everything it made. For comparison, in the same run: the same positions
+    through ``vertices.foreach_set("co")``, and the albedo written into a float image.
 
     Returns:
         A JSON-ready dict: ``apply_ms`` (median of the whole update), its ``apply_stats``
@@ -165,3 +191,29 @@ def measure(vertices: int = 40000, map_res: int = 1024, repeats: int = 20, seed:
         "position_attribute_speedup": round(co_ms / max(vertices_ms, 1e-6), 1),
         "albedo_float_image_ms": _stats(float_samples)["median"],
     }
+
+
+def main(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(
+        prog="bench_blender_apply.py", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument("--vertices", type=int, default=40000)
+    parser.add_argument("--map-res", type=int, default=1024, help="albedo and normal map size")
+    parser.add_argument("--repeats", type=int, default=20)
+    # Blender passes a script's own arguments after "--"; plain Python passes them directly.
+    args = parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])
+    extension = extension_loader.load_extension(extension_loader.ROOT, PACKAGE)
+    extension.register()
+    try:
+        result_objects = importlib.import_module(PACKAGE + ".clipmesh_addon.result_objects")
+        result = measure(result_objects, args.vertices, args.map_res, args.repeats)
+    finally:
+        # The bpy 4.2 module crashes at exit when an extension is left registered.
+        extension.unregister()
+    # bpy may print to stdout itself: the result is the last line.
+    sys.stdout.write(json.dumps(result) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

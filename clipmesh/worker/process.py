@@ -1,18 +1,18 @@
-"""The worker as a child process: start it, talk to it, and make sure it ends (no bpy here).
+"""The client end of the worker protocol: start the worker, talk to it, make sure it ends.
 
-Frames arrive on the worker's stdout; a reader thread turns them into :class:`Message` objects
-on a queue, so Blender's main thread only ever takes what is already there and never waits on
-the pipe. A second thread keeps the last lines of the worker's stderr (its log), which is what
-a user needs to see when the worker dies. Anything off in the stream (a truncated or malformed
-frame) ends the reading with a :class:`WorkerFault` on the queue instead of a traceback.
+Numpy and the standard library only (no torch, no bpy): Blender runs this side. Frames arrive on
+the worker's stdout; a reader thread turns them into :class:`~clipmesh.protocol.Message`
+objects on a queue, so the caller's thread (Blender's main thread) only ever takes what is
+already there and never waits on the pipe. The worker's stderr is its log: :class:`ChildProcess`
+keeps its last lines, which is what a user needs to see when the worker dies. Anything off in
+the stream (a truncated or malformed frame) ends the reading with a :class:`WorkerFault` on the
+queue instead of a traceback.
 """
 
 from __future__ import annotations
 
-import collections
 import logging
 import queue
-import subprocess
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -20,7 +20,8 @@ from typing import Any
 
 import numpy as np
 
-from ..clipmesh.protocol import WORKER_TO_BLENDER, Message, MessageReader, write_message
+from ..protocol import WORKER_TO_BLENDER, Message, MessageReader, write_message
+from .child import ChildProcess
 
 __all__ = ["StreamEnd", "WorkerFault", "WorkerProcess"]
 
@@ -29,6 +30,8 @@ log = logging.getLogger(__name__)
 # Seconds the worker gets to finish after its stdin closes, then after SIGTERM, before SIGKILL.
 _EXIT_GRACE_S = 5.0
 _TERMINATE_GRACE_S = 3.0
+# How long close() waits for the frame reader to take the last frames off the pipe.
+_FRAMES_JOIN_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -43,6 +46,11 @@ class StreamEnd:
     """The worker closed its stdout (it exited, or is about to)."""
 
 
+def _log_worker_line(line: str) -> None:
+    if line:
+        log.debug("worker: %s", line)
+
+
 class WorkerProcess:
     """One running worker.
 
@@ -50,6 +58,9 @@ class WorkerProcess:
         argv: the command, e.g. ``[python, "-m", "clipmesh.worker"]``.
         env: its environment.
         log_lines: how many of its last stderr lines to keep.
+
+    Raises:
+        OSError: the worker could not be started (the message names the program).
     """
 
     def __init__(
@@ -57,32 +68,23 @@ class WorkerProcess:
     ) -> None:
         self.argv = list(argv)
         self._queue: queue.Queue[Message | WorkerFault | StreamEnd] = queue.Queue()
-        self._log: collections.deque[str] = collections.deque(maxlen=log_lines)
-        self._send_lock = threading.Lock()
         try:
-            self._process = subprocess.Popen(
-                self.argv,
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                env=None if env is None else dict(env),
-                bufsize=0,
+            self._child = ChildProcess(
+                self.argv, env=env, pipes=True, tail=log_lines, on_line=_log_worker_line
             )
         except OSError as error:
             raise OSError(f"cannot start the worker {self.argv[0]!r}: {error}") from None
-        self._threads = [
-            threading.Thread(target=self._read_frames, name="clipmesh-frames", daemon=True),
-            threading.Thread(target=self._read_log, name="clipmesh-log", daemon=True),
-        ]
-        for thread in self._threads:
-            thread.start()
+        self._frames = threading.Thread(
+            target=self._read_frames, name="clipmesh-frames", daemon=True
+        )
+        self._frames.start()
 
     @property
     def pid(self) -> int:
-        return self._process.pid
+        return self._child.pid
 
     def _read_frames(self) -> None:
-        reader = MessageReader(self._process.stdout, types=WORKER_TO_BLENDER)
+        reader = MessageReader(self._child.stdout, types=WORKER_TO_BLENDER)
         try:
             for message in reader:
                 self._queue.put(message)
@@ -91,13 +93,6 @@ class WorkerProcess:
         else:
             self._queue.put(StreamEnd())
 
-    def _read_log(self) -> None:
-        for raw in self._process.stderr:
-            line = raw.decode("utf-8", "replace").rstrip()
-            if line:
-                self._log.append(line)
-                log.debug("worker: %s", line)
-
     def send(
         self,
         message_type: str,
@@ -105,9 +100,8 @@ class WorkerProcess:
         arrays: Mapping[str, np.ndarray] | None = None,
     ) -> bool:
         """Send one message; False if the worker no longer reads (it has exited)."""
-        try:
-            with self._send_lock:
-                write_message(self._process.stdin, message_type, fields, arrays)
+        try:  # write_message holds the process's one frame-writing lock
+            write_message(self._child.stdin, message_type, fields, arrays)
         except (BrokenPipeError, OSError, ValueError):  # ValueError: the pipe is closed
             return False
         return True
@@ -129,37 +123,18 @@ class WorkerProcess:
             return items
 
     def log_tail(self, lines: int = 10) -> list[str]:
-        """The worker's last stderr lines."""
-        return list(self._log)[-lines:]
+        """The worker's last non-empty stderr lines."""
+        return [line for line in self._child.tail() if line.strip()][-lines:]
 
     @property
     def returncode(self) -> int | None:
         """The exit code, or None while it runs."""
-        return self._process.poll()
+        return self._child.returncode
 
     def close(self) -> int:
         """End the worker and wait for it: close its stdin (it stops at the end of the iteration
         it is in), then terminate, then kill. Idempotent; returns the exit code."""
-        process = self._process
-        if process.poll() is None:
-            try:
-                process.stdin.close()
-            except OSError:
-                pass
-            try:
-                process.wait(_EXIT_GRACE_S)
-            except subprocess.TimeoutExpired:
-                process.terminate()
-                try:
-                    process.wait(_TERMINATE_GRACE_S)
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait()
-        for thread in self._threads:
-            thread.join(1.0)
-        for stream in (process.stdin, process.stdout, process.stderr):
-            try:
-                stream.close()
-            except OSError:
-                pass
-        return process.returncode
+        code = self._child.stop(exit_grace=_EXIT_GRACE_S, terminate_grace=_TERMINATE_GRACE_S)
+        self._frames.join(_FRAMES_JOIN_S)
+        self._child.close()
+        return code

@@ -1,5 +1,7 @@
 """Train a diffusion prior (``clipmesh.guidance.prior.DiffusionPrior``) on paired CLIP embeddings.
 
+The command line is ``python -m clipmesh.training prior`` (``clipmesh.training.__main__``).
+
 Data: two ``.npy`` files with one row per (text, image) pair, ``[N, d]`` float16 or float32 each
 (the layout of the public precomputed LAION embeddings). They are memory-mapped, never loaded
 whole: every step gathers one batch of rows at sorted random indices (sorted so that the reads

@@ -1,0 +1,383 @@
+"""Training and evaluating the shipped shapes-and-colours CLIP models (docs/OFFLINE_MODEL.md).
+
+A small open_clip CLIP (custom config: a small image tower, a small text tower with open_clip's
+own 49408-token vocabulary) learns captions such as "a red cube" from renders of the
+vocabulary of ``clipmesh.guidance.shipped`` (``clipmesh.training.offline_renders``: how the
+images are made). ``tools/train_offline_model.py`` is the command line of ``train_and_save``.
+
+- Grey 0.5 (``UNTEXTURED_GREY``, the optimizer's untextured views) is one of the colours, and
+  an extra loss teaches shape alone: an untextured grey render must rank "a <colour> <its
+  shape>" first among the six shapes in that colour, so that untextured views pull the
+  geometry toward the prompt's shape whatever its colour word.
+- Loss: the symmetric InfoNCE of CLIP with its learnable temperature (logit scale), on batches
+  holding each shape-colour class exactly once per ``views_per_class`` (so there are no false
+  negatives).
+- Everything is seeded, and ``train_and_save`` runs single-threaded with torch's deterministic
+  algorithms by default: the same arguments give the same weights, bit for bit.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from ..guidance.shipped import COLOURS, SHAPES, TEMPLATES, caption, classes
+from ..render.renderer import UNTEXTURED_GREY
+from .offline_renders import (
+    ShadingPool,
+    composite_batch,
+    jittered,
+    render_caption_views,
+    render_pool,
+)
+
+__all__ = [
+    "VISION_TOWERS",
+    "TrainingRun",
+    "build_model",
+    "evaluate_folder",
+    "model_config",
+    "retrieval_accuracy",
+    "save",
+    "train",
+    "train_and_save",
+]
+
+_logger = logging.getLogger(__name__)
+
+#: Image towers: open_clip's ModifiedResNet (a layers list) or its ViT. The shipped models use
+#: the ResNet: from scratch on this data a small ViT learned far too slowly for the CPU budget
+#: (about 20% batch accuracy after 600 steps, docs/OFFLINE_MODEL.md).
+VISION_TOWERS = {
+    "resnet": {"layers": [1, 1, 1, 1], "width": 16},
+    "vit": {"patch_size": 8, "width": 128, "layers": 4, "head_width": 32, "mlp_ratio": 2.0},
+}
+# Weight of the shape-only loss on untextured grey views against the CLIP loss.
+SHAPE_LOSS_WEIGHT = 0.5
+# CLIP's cap on the learnable logit scale (temperature).
+MAX_LOGIT_SCALE = 100.0
+
+
+def model_config(image_size: int = 64, tower: str = "resnet") -> dict:
+    """The open_clip_config.json of the shipped models: a small image tower (VISION_TOWERS)
+    and a 2-layer, 32-wide text transformer on open_clip's vocabulary; 64-dim embedding."""
+    return {
+        "model_cfg": {
+            "embed_dim": 64,
+            "vision_cfg": {"image_size": image_size, **VISION_TOWERS[tower]},
+            "text_cfg": {
+                "context_length": 16,
+                "vocab_size": 49408,
+                "width": 32,
+                "heads": 4,
+                "layers": 2,
+                "mlp_ratio": 2.0,
+            },
+        },
+        "preprocess_cfg": {
+            "mean": [0.5, 0.5, 0.5],
+            "std": [0.25, 0.25, 0.25],
+            "interpolation": "bicubic",
+            "resize_mode": "shortest",
+        },
+    }
+
+
+def build_model(config: dict, seed: int) -> torch.nn.Module:
+    """An open_clip CLIP of ``config``, initialized from ``seed``."""
+    import open_clip
+
+    torch.manual_seed(seed)
+    return open_clip.model.CLIP(**config["model_cfg"])
+
+
+def _tokenizer(config: dict):
+    import open_clip
+
+    return open_clip.tokenizer.SimpleTokenizer(
+        context_length=config["model_cfg"]["text_cfg"]["context_length"]
+    )
+
+
+def _normalize(images: torch.Tensor, config: dict) -> torch.Tensor:
+    """[B,s,s,3] in [0, 1] -> [B,3,s,s] normalized with the config's mean and std."""
+    pp = config["preprocess_cfg"]
+    mean = torch.tensor(pp["mean"]).view(1, 3, 1, 1)
+    std = torch.tensor(pp["std"]).view(1, 3, 1, 1)
+    return (images.permute(0, 3, 1, 2) - mean) / std
+
+
+def _optimizer(model: torch.nn.Module, lr: float) -> torch.optim.Optimizer:
+    """AdamW with weight decay on the weight matrices only (not on embeddings, biases, norms)."""
+    decay = [p for n, p in model.named_parameters() if p.ndim >= 2 and "embedding" not in n]
+    rest = [p for n, p in model.named_parameters() if not (p.ndim >= 2 and "embedding" not in n)]
+    return torch.optim.AdamW(
+        [{"params": decay, "weight_decay": 0.05}, {"params": rest, "weight_decay": 0.0}],
+        lr=lr,
+        betas=(0.9, 0.98),
+        eps=1e-6,
+    )
+
+
+@dataclass
+class _Batch:
+    """One step's images and captions: ``images`` [m + g, s, s, 3], the m class views first,
+    then the g untextured grey views; ``texts`` the n class captions, then the six shape
+    captions in one colour word."""
+
+    images: torch.Tensor
+    texts: list[str]
+    classes: int  # n
+    class_views: int  # m = n * views_per_class
+    grey_shapes: list[str]
+
+
+def _draw_batch(
+    pool: ShadingPool, views_per_class: int, grey_per_shape: int, generator: torch.Generator
+) -> _Batch:
+    """Every (shape, colour) class ``views_per_class`` times with a random template each, and
+    ``grey_per_shape`` untextured grey views of each shape against the six shapes in one
+    random colour word."""
+    pairs = classes()
+    shape_names = list(SHAPES)
+    colour_names = list(COLOURS)
+    shown = pairs * views_per_class
+    colours = torch.cat([jittered(COLOURS[c], 1, generator) for _, c in shown])
+    images = composite_batch(pool, [s for s, _ in shown], colours, generator)
+    templates = torch.randint(len(TEMPLATES), (len(pairs),), generator=generator)
+    texts = [caption(s, c, int(t)) for (s, c), t in zip(pairs, templates, strict=True)]
+    grey_shapes = [s for s in shape_names for _ in range(grey_per_shape)]
+    untextured = torch.full((len(grey_shapes), 3), UNTEXTURED_GREY)
+    grey = composite_batch(pool, grey_shapes, untextured, generator)
+    word = colour_names[int(torch.randint(len(colour_names), (1,), generator=generator))]
+    shape_texts = [caption(s, word) for s in shape_names]
+    return _Batch(
+        torch.cat([images, grey]), texts + shape_texts, len(pairs), len(shown), grey_shapes
+    )
+
+
+def _batch_loss(
+    model: torch.nn.Module, tokenizer, config: dict, batch: _Batch, views_per_class: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(loss, class logits [m, n], their targets [m], logit scale) of one batch: the symmetric
+    InfoNCE over the class views (image -> caption, and caption -> its class's views) plus
+    the shape-only loss on the grey views."""
+    n, m = batch.classes, batch.class_views
+    image_emb = F.normalize(model.encode_image(_normalize(batch.images, config)))
+    text_emb = F.normalize(model.encode_text(tokenizer(batch.texts)))
+    scale = model.logit_scale.exp().clamp(max=MAX_LOGIT_SCALE)
+    logits = scale * image_emb[:m] @ text_emb[:n].T  # [m images, n captions]
+    target = torch.arange(n).repeat(views_per_class)
+    own = F.one_hot(target, n).T.float() / views_per_class  # [n, m]: a caption's views
+    clip_loss = (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, own)) / 2
+    shape_logits = scale * image_emb[m:] @ text_emb[n:].T
+    shape_names = list(SHAPES)
+    shape_target = torch.tensor([shape_names.index(s) for s in batch.grey_shapes])
+    shape_loss = F.cross_entropy(shape_logits, shape_target)
+    return clip_loss + SHAPE_LOSS_WEIGHT * shape_loss, logits, target, scale
+
+
+def train(
+    *,
+    seed: int,
+    steps: int,
+    views_per_shape: int,
+    image_size: int = 64,
+    tower: str = "resnet",
+    lr: float = 2e-3,
+    warmup: int = 100,
+    grey_per_shape: int = 2,
+    views_per_class: int = 1,
+    log_every: int = 50,
+) -> tuple[torch.nn.Module, dict, dict]:
+    """Train one model. Returns (model in eval mode, its open_clip config, a training log).
+
+    Each step shows every (shape, colour) class ``views_per_class`` times: images are scored
+    against the classes' captions (image -> text) and each caption against all images, its
+    own class's views sharing the target (text -> image). The learning rate warms up over
+    ``warmup`` steps, then decays on a cosine.
+    """
+    config = model_config(image_size, tower)
+    generator = torch.Generator().manual_seed(seed)
+    started = time.perf_counter()
+    pool = render_pool(views_per_shape, image_size, generator)
+    render_s = time.perf_counter() - started
+    _logger.info("rendered %d pool views in %.1f s", views_per_shape * len(SHAPES), render_s)
+
+    model = build_model(config, seed)
+    tokenizer = _tokenizer(config)
+    optimizer = _optimizer(model, lr)
+    log: dict = {"steps": [], "render_s": render_s}
+    model.train()
+    for step in range(steps):
+        scale_lr = min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * step / steps))
+        for group in optimizer.param_groups:
+            group["lr"] = lr * scale_lr
+        batch = _draw_batch(pool, views_per_class, grey_per_shape, generator)
+        loss, logits, target, scale = _batch_loss(model, tokenizer, config, batch, views_per_class)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        with torch.no_grad():
+            model.logit_scale.clamp_(0, math.log(MAX_LOGIT_SCALE))
+        if step % log_every == 0 or step == steps - 1:
+            entry = {
+                "step": step,
+                "loss": round(float(loss.detach()), 4),
+                "batch_accuracy": round(float((logits.argmax(1) == target).float().mean()), 3),
+                "logit_scale": round(float(scale.detach()), 2),
+                "elapsed_s": round(time.perf_counter() - started, 1),
+            }
+            log["steps"].append(entry)
+            _logger.info("%s", entry)
+    log["train_s"] = time.perf_counter() - started
+    model.eval()
+    return model, config, log
+
+
+def save(model: torch.nn.Module, config: dict, folder: Path) -> Path:
+    """Write ``folder``/open_clip_config.json and open_clip_model.safetensors (float16)."""
+    from safetensors.torch import save_file
+
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "open_clip_config.json").write_text(json.dumps(config, indent=2) + "\n")
+    state = {k: v.detach().to(torch.float16).contiguous() for k, v in model.state_dict().items()}
+    path = folder / "open_clip_model.safetensors"
+    save_file(state, str(path))
+    path.chmod(0o644)  # safetensors writes 0600; package data must be readable by all
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Evaluation on fresh renders (full renders through clipmesh.render.render).
+
+
+def retrieval_accuracy(
+    guidance,
+    *,
+    seed: int,
+    views_per_caption: int,
+    colours: Sequence[str] = tuple(COLOURS),
+    held_out: bool = False,
+    res: int = 128,
+) -> float:
+    """Share of fresh renders whose own caption ("a red cube") ranks first among all
+    shape x colour captions of ``colours``, under the first model of a ClipGuidance."""
+    generator = torch.Generator().manual_seed(seed)
+    pairs = classes(colours)
+    texts = [caption(s, c) for s, c in pairs]
+    text_emb = guidance.encode_text(texts)[0]
+    correct = total = 0
+    for index, (shape, colour) in enumerate(pairs):
+        images = render_caption_views(
+            shape, colour, views_per_caption, generator, res=res, held_out=held_out
+        )
+        with torch.no_grad():
+            image_emb = guidance.encode_images(images)[0]
+        correct += int((image_emb @ text_emb.T).argmax(1).eq(index).sum())
+        total += len(images)
+    return correct / total
+
+
+def evaluate_folder(folder: Path, seed: int, views_per_caption: int) -> dict:
+    """Accuracies of the saved model in ``folder`` (loaded as ClipGuidance would load it)."""
+    from ..guidance import ClipGuidance, ModelSpec
+
+    guidance = ClipGuidance([ModelSpec(f"local-dir:{folder}", None)], offline=True)
+    eight = tuple(c for c in COLOURS if c != "gray")
+    return {
+        "eval_seed": seed,
+        "views_per_caption": views_per_caption,
+        "accuracy_54": retrieval_accuracy(guidance, seed=seed, views_per_caption=views_per_caption),
+        "accuracy_48_no_gray": retrieval_accuracy(
+            guidance, seed=seed + 1, views_per_caption=views_per_caption, colours=eight
+        ),
+        "accuracy_54_held_out_45deg": retrieval_accuracy(
+            guidance, seed=seed + 2, views_per_caption=views_per_caption, held_out=True
+        ),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# A whole run: train, save, evaluate, log.
+
+
+@dataclass(frozen=True)
+class TrainingRun:
+    """One shipped model's training, as ``tools/train_offline_model.py`` takes it (its options
+    have these names and defaults). ``eval_views`` fresh views per caption are evaluated after
+    training (0: none), from ``eval_seed`` (None: 1000 + ``seed``)."""
+
+    name: str
+    seed: int
+    steps: int = 4000
+    views_per_shape: int = 400
+    image_size: int = 64
+    tower: str = "resnet"
+    views_per_class: int = 2
+    threads: int = 1
+    eval_views: int = 4
+    eval_seed: int | None = None
+
+
+def _record(run: TrainingRun, model: torch.nn.Module, log: dict, weights: Path) -> dict:
+    """The training part of a run's ``training.json``: its settings, times, sizes and log."""
+    return {
+        "name": run.name,
+        "seed": run.seed,
+        "steps": run.steps,
+        "views_per_shape": run.views_per_shape,
+        "tower": run.tower,
+        "views_per_class": run.views_per_class,
+        "threads": run.threads,
+        "torch": torch.__version__,
+        "train_s": round(log["train_s"], 1),
+        "pool_render_s": round(log["render_s"], 1),
+        "weights_bytes": weights.stat().st_size,
+        "parameters": sum(p.numel() for p in model.parameters()),
+        "log": log["steps"],
+    }
+
+
+def train_and_save(run: TrainingRun, out: Path) -> dict:
+    """Train ``run`` on ``run.threads`` torch threads with deterministic algorithms (both
+    restored afterwards), save the model as ``out/<name>/`` and evaluate it there; writes and
+    returns the run's record (``training.json`` in that folder)."""
+    threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
+    torch.set_num_threads(run.threads)
+    torch.use_deterministic_algorithms(True)
+    try:
+        model, config, log = train(
+            seed=run.seed,
+            steps=run.steps,
+            views_per_shape=run.views_per_shape,
+            image_size=run.image_size,
+            tower=run.tower,
+            views_per_class=run.views_per_class,
+        )
+        folder = out / run.name
+        info = _record(run, model, log, save(model, config, folder))
+        if run.eval_views > 0:
+            started = time.perf_counter()
+            eval_seed = 1000 + run.seed if run.eval_seed is None else run.eval_seed
+            info.update(evaluate_folder(folder, eval_seed, run.eval_views))
+            info["eval_s"] = round(time.perf_counter() - started, 1)
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+    (folder / "training.json").write_text(json.dumps(info, indent=2) + "\n")
+    _logger.info(
+        "%s: trained in %.1f s; %s",
+        run.name,
+        log["train_s"],
+        {k: v for k, v in info.items() if k.startswith(("accuracy", "weights"))},
+    )
+    return info

@@ -1,0 +1,256 @@
+"""The training and evaluation images of the shipped offline CLIP models (docs/OFFLINE_MODEL.md).
+
+Renders, by the project's own differentiable renderer, of the vocabulary's six closed
+primitives in its nine colours (``clipmesh.guidance.shipped``), from the optimizer's random
+views, lights, image offsets and backgrounds.
+
+How the training data is made, and why:
+
+- Geometry and lighting are rendered once per view with a white, opaque albedo on black; the
+  render of that view in colour ``c`` over background ``B`` is then ``c * S + B * (1 - A)``
+  (``S`` the shaded white render, ``A`` its coverage): the renderer's shading is linear in
+  the albedo. So every training step composites fresh colours and backgrounds onto a pool of
+  renders (``render_pool``, ``composite_batch``) at almost no cost. Evaluation renders every
+  view in full, through ``render`` (``render_caption_views``).
+- Views: a quarter of them exactly the optimizer's under the paper's preset
+  (``OPTIMIZER_VIEWS``: elevation 90 * Beta(1, 5), fov 30-90 deg, distance 5-12
+  bounding-sphere radii), what the guiding model is shown; three quarters "framed"
+  (elevation uniform in 0-50 deg, fov 30-60 deg, distance 3-7 radii), where the object is
+  large enough at the models' 64 px to tell a cube from a cylinder, and the held-out 45 deg
+  evaluation pose is inside what the models know (as it is for a real CLIP). All with image
+  offsets up to 0.25, cosine-sampled lights and ``random_backgrounds`` (made at 4x the input
+  size and downsampled, as the optimizer's 512^2 backgrounds reach CLIP).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..geometry import TriangleMesh, vertex_normals
+from ..guidance.shipped import COLOURS, SHAPES
+from ..optim.config import preset
+from ..render.augment import random_backgrounds
+from ..render.camera import (
+    Cameras,
+    held_out_camera,
+    image_offsets,
+    light_directions,
+    sample_cameras,
+)
+from ..render.renderer import RenderMesh, render
+
+__all__ = [
+    "MAX_OFFSET",
+    "OPTIMIZER_VIEWS",
+    "ShadingPool",
+    "composite_batch",
+    "jittered",
+    "normalized_mesh",
+    "render_caption_views",
+    "render_pool",
+    "resize",
+]
+
+#: The optimizer's views that a quarter of the training views copy: the paper's reference
+#: run, the ranges the shipped models were trained on.
+OPTIMIZER_VIEWS = preset("paper")
+#: Image-space offsets of every training view, in NDC (the object off the image centre).
+MAX_OFFSET = 0.25
+# The framed views (module doc).
+FRAMED_FOV_DEG = (30.0, 60.0)
+FRAMED_DISTANCE = (3.0, 7.0)
+FRAMED_ELEVATION_MAX = 50.0
+# Backgrounds are made at this multiple of the input size, then downsampled.
+BACKGROUND_SUPERSAMPLE = 4
+# Colour jitter per channel (uniform +-), so that "red" is a range, not one value.
+COLOUR_JITTER = 0.06
+# Views rendered at once into the pool, each chunk with its own stretch of the primitive.
+POOL_CHUNK = 24
+
+
+def normalized_mesh(mesh: TriangleMesh, scale: Sequence[float] = (1.0, 1.0, 1.0)) -> RenderMesh:
+    """A white, opaque RenderMesh of ``mesh`` scaled per axis, then framed as the optimizer
+    frames a scene: bounding-box centre at the origin, bounding-sphere radius 1. Smooth
+    (area-weighted) vertex normals."""
+    v = mesh.vertices * np.asarray(scale, dtype=np.float64)
+    v = v - (v.min(0) + v.max(0)) / 2
+    v = v / np.linalg.norm(v, axis=1).max()
+    return RenderMesh(
+        positions=torch.tensor(v, dtype=torch.float32),
+        normals=torch.tensor(vertex_normals(v, mesh.faces), dtype=torch.float32),
+        tris=torch.tensor(mesh.faces, dtype=torch.int64),
+        uvs=torch.tensor(mesh.uvs, dtype=torch.float32),
+        uv_faces=torch.tensor(mesh.uv_faces, dtype=torch.int64),
+        albedo=torch.ones(1, 1, 4),
+    )
+
+
+def framed_cameras(n: int, generator: torch.Generator) -> Cameras:
+    """Random "framed" views (module doc): elevation U[0, 50] deg, fov 30-60, distance 3-7."""
+    return sample_cameras(
+        n,
+        generator=generator,
+        fov=FRAMED_FOV_DEG,
+        distance=FRAMED_DISTANCE,
+        elevation_max_deg=FRAMED_ELEVATION_MAX,
+        elevation_beta=1.0,
+    )
+
+
+def _concat(parts: Sequence[Cameras]) -> Cameras:
+    return Cameras(
+        view=torch.cat([c.view for c in parts]),
+        proj=torch.cat([c.proj for c in parts]),
+        eye=torch.cat([c.eye for c in parts]),
+        fov_deg=torch.cat([c.fov_deg for c in parts]),
+        target=torch.cat([c.target for c in parts]),
+    )
+
+
+def training_cameras(n: int, generator: torch.Generator) -> Cameras:
+    """n // 4 of the optimizer's views (``OPTIMIZER_VIEWS``), then framed views."""
+    first = n // 4
+    optimizer_views = sample_cameras(
+        first,
+        generator=generator,
+        fov=OPTIMIZER_VIEWS.fov_deg,
+        distance=OPTIMIZER_VIEWS.distance,
+        elevation_max_deg=OPTIMIZER_VIEWS.elevation_max_deg,
+        elevation_beta=OPTIMIZER_VIEWS.elevation_beta,
+    )
+    return _concat([optimizer_views, framed_cameras(n - first, generator)])
+
+
+def resize(images: torch.Tensor, size: int) -> torch.Tensor:
+    """[B,H,W,C] -> [B,size,size,C], antialiased bicubic as ClipGuidance resizes renders."""
+    x = images.permute(0, 3, 1, 2)
+    x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True)
+    return x.permute(0, 2, 3, 1)
+
+
+def _backgrounds(n: int, size: int, generator: torch.Generator) -> torch.Tensor:
+    """[n,size,size,3] random_backgrounds made at BACKGROUND_SUPERSAMPLE x size, downsampled."""
+    big = size * BACKGROUND_SUPERSAMPLE
+    return resize(random_backgrounds(n, big, big, generator), size)
+
+
+@dataclass
+class ShadingPool:
+    """Per shape, renders of white opaque meshes on black: shading ``S`` [N,s,s,1] and
+    coverage ``A`` [N,s,s,1] (float16, at the model's input size)."""
+
+    shading: dict[str, torch.Tensor]
+    coverage: dict[str, torch.Tensor]
+
+
+def _render_chunk(
+    mesh: TriangleMesh, stretch: torch.Tensor, n: int, size: int, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Shading and coverage [n,size,size,1] of ``mesh`` stretched per axis, rendered at twice
+    ``size`` from n training views and downsampled."""
+    res = 2 * size
+    cameras = training_cameras(n, generator)
+    lights = light_directions(cameras, generator)
+    offsets = image_offsets(n, generator, MAX_OFFSET)
+    with torch.no_grad():
+        out = render(
+            normalized_mesh(mesh, stretch.tolist()),
+            cameras,
+            res,
+            torch.zeros(1, res, res, 3),
+            light_pos=lights,
+            layers=1,
+            offsets=offsets,
+        )
+    return resize(out.image[..., :1], size).half(), resize(out.alpha, size).clamp(0, 1).half()
+
+
+def render_pool(views_per_shape: int, size: int, generator: torch.Generator) -> ShadingPool:
+    """Render the geometry-and-lighting pool of every shape at ``size``.
+
+    Each chunk of POOL_CHUNK views gets its own mild per-axis stretch of the primitive
+    (0.85-1.15), so the models see a family of cubes, not one cube.
+    """
+    shading, coverage = {}, {}
+    for name, make in SHAPES.items():
+        mesh = make()
+        s_parts, a_parts = [], []
+        done = 0
+        while done < views_per_shape:
+            n = min(POOL_CHUNK, views_per_shape - done)
+            stretch = 0.85 + 0.3 * torch.rand(3, generator=generator, dtype=torch.float64)
+            if name in ("sphere", "cube", "torus"):
+                # Their identity is their symmetry: keep x = y (a torus stays round).
+                stretch[1] = stretch[0]
+            s, a = _render_chunk(mesh, stretch, n, size, generator)
+            s_parts.append(s)
+            a_parts.append(a)
+            done += n
+        shading[name] = torch.cat(s_parts)
+        coverage[name] = torch.cat(a_parts)
+    return ShadingPool(shading, coverage)
+
+
+def jittered(colour: Sequence[float], n: int, generator: torch.Generator) -> torch.Tensor:
+    """[n,3] colours within +-COLOUR_JITTER of ``colour``, clamped to [0, 1]."""
+    base = torch.tensor(colour, dtype=torch.float32)
+    noise = (2 * torch.rand(n, 3, generator=generator) - 1) * COLOUR_JITTER
+    return (base + noise).clamp(0.0, 1.0)
+
+
+def composite_batch(
+    pool: ShadingPool,
+    shapes: Sequence[str],
+    colours: torch.Tensor,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """[B,s,s,3] images: a random pool view of each shape, in each colour [B,3], over a fresh
+    random background."""
+    size = next(iter(pool.shading.values())).shape[1]
+    images_s, images_a = [], []
+    for shape in shapes:
+        k = int(torch.randint(len(pool.shading[shape]), (1,), generator=generator))
+        images_s.append(pool.shading[shape][k])
+        images_a.append(pool.coverage[shape][k])
+    s = torch.stack(images_s).float()
+    a = torch.stack(images_a).float()
+    background = _backgrounds(len(shapes), size, generator)
+    return colours[:, None, None, :] * s + background * (1.0 - a)
+
+
+def render_caption_views(
+    shape: str,
+    colour: str,
+    n: int,
+    generator: torch.Generator,
+    *,
+    res: int = 128,
+    held_out: bool = False,
+) -> torch.Tensor:
+    """[n,res,res,3] full renders of a coloured primitive over random backgrounds.
+
+    ``held_out``: the evaluation pose (45 deg elevation, fov 60, distance 10) at n azimuths
+    spread round the object (plus a random phase), no image offset; else random framed views
+    (``framed_cameras``) with image offsets.
+    """
+    rmesh = normalized_mesh(SHAPES[shape]())
+    colour_rgb = jittered(COLOURS[colour], 1, generator)[0]
+    rmesh.albedo = torch.cat([colour_rgb, torch.ones(1)]).view(1, 1, 4)
+    if held_out:
+        phase = float(torch.rand(1, generator=generator)) * 360.0
+        cameras = _concat([held_out_camera(azimuth_deg=phase + 360.0 * k / n) for k in range(n)])
+        offsets = None
+    else:
+        cameras = framed_cameras(n, generator)
+        offsets = image_offsets(n, generator, MAX_OFFSET)
+    lights = light_directions(cameras, generator)
+    background = random_backgrounds(n, res, res, generator)
+    with torch.no_grad():
+        return render(
+            rmesh, cameras, res, background, light_pos=lights, layers=2, offsets=offsets
+        ).image

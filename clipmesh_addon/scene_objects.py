@@ -1,0 +1,139 @@
+"""Blender objects and settings -> the engine's ``SceneObject`` and the ``start`` request.
+
+The one place where a Blender object's role becomes the engine's description of it: the
+object's panel settings become its ``trainable`` set, a frozen object's look (its image, or its
+plain colour) becomes its albedo map, and ``SceneObject`` itself checks the result. The worker
+receives these very objects (``clipmesh.worker.messages``) and checks them again as untrusted
+input, with the same code.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import bpy
+import numpy as np
+
+from ..clipmesh.scene import Scene, SceneObject, plain_color
+from ..clipmesh.worker.messages import StartRequest, Streaming
+from . import scene_arrays
+
+__all__ = ["StartError", "config_overrides", "scene_object", "start_request"]
+
+
+class StartError(ValueError):
+    """A run cannot start; the message lists every object that cannot take part and why."""
+
+
+def config_overrides(settings) -> tuple[str, dict]:
+    """(preset, overrides) of the scene's ``clipmesh`` settings, as the start message has them.
+
+    The panel's schedule and camera fields are always sent (choosing a preset fills them in);
+    the preset supplies everything the panel does not show. A camera range is sent as
+    (min, max) whichever order its two fields hold.
+    """
+    tag = settings.clip_tag.strip() or None
+    overrides = {
+        "iterations": settings.iterations,
+        "batch": settings.batch,
+        "render_res": settings.render_res,
+        "texture_res": settings.texture_res,
+        "distance": sorted(float(v) for v in settings.camera_distance),
+        "fov_deg": sorted(float(v) for v in settings.camera_fov),
+        "clip_models": [[settings.clip_model.strip(), tag]],
+        "seed": settings.seed,
+        "device": settings.device,
+        "prior_weight": settings.prior_weight if settings.use_prior else 0.0,
+        "prior_checkpoint": (
+            bpy.path.abspath(settings.prior_checkpoint) if settings.use_prior else None
+        ),
+    }
+    return settings.preset, overrides
+
+
+def _trainable(props) -> frozenset[str]:
+    """The object's panel settings as the engine's trainable parts (empty: frozen)."""
+    if props.role == "FROZEN":
+        return frozenset()
+    flags = (
+        ("vertices", props.train_shape),
+        ("texture", props.train_texture),
+        ("normal_map", props.train_normal),
+    )
+    return frozenset(part for part, on in flags if on)
+
+
+def _linear_to_srgb(color: Iterable[float]) -> np.ndarray:
+    """RGBA: the engine's maps hold display (sRGB-encoded) values, as CLIP sees images;
+    Blender's colour sockets are linear."""
+    c = np.clip(np.asarray(list(color), dtype=np.float64), 0.0, 1.0)
+    rgb = np.where(c[:3] <= 0.0031308, 12.92 * c[:3], 1.055 * c[:3] ** (1 / 2.4) - 0.055)
+    return np.array([*rgb.tolist(), float(c[3]) if len(c) > 3 else 1.0])
+
+
+def _frozen_look(obj: bpy.types.Object, arrays: scene_arrays.MeshArrays):
+    """(albedo, uvs, uv_faces) of a frozen object: its image where it has UVs to map it with,
+    else one colour (the image's mean, or the material's colour) painted over it."""
+    base = scene_arrays.base_color(obj)
+    if isinstance(base, np.ndarray) and arrays.uvs is not None:
+        return base, arrays.uvs, arrays.uv_faces
+    mean = base.reshape(-1, 4).mean(0) if isinstance(base, np.ndarray) else base
+    return plain_color(_linear_to_srgb(mean), len(arrays.triangles), arrays.uvs, arrays.uv_faces)
+
+
+def scene_object(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph) -> SceneObject:
+    """The object as the engine takes it: its evaluated mesh in local space, its
+    ``matrix_world``, what it optimizes, its look when frozen, its own prompt and level.
+
+    Raises:
+        ValueError (``MeshError`` among them): naming the object, when it cannot take part.
+    """
+    arrays = scene_arrays.object_arrays(obj, depsgraph)
+    props = obj.clipmesh
+    trainable = _trainable(props)
+    albedo, uvs, uv_faces = None, arrays.uvs, arrays.uv_faces
+    if not trainable:
+        albedo, uvs, uv_faces = _frozen_look(obj, arrays)
+    return SceneObject(
+        obj.name,
+        arrays.vertices,
+        arrays.triangles,
+        uvs,
+        uv_faces,
+        albedo=albedo,
+        transform=arrays.matrix_world,
+        trainable=trainable,
+        prompt=props.prompt.strip() or None,
+        level=props.level,
+    )
+
+
+def start_request(context: bpy.types.Context, objects: Iterable[bpy.types.Object]) -> StartRequest:
+    """The request that starts a run on ``objects`` with the scene's settings.
+
+    Raises:
+        StartError: listing every object that cannot take part and why, or what the scene
+            lacks (a prompt, an object to optimize); nothing is started then.
+    """
+    settings = context.scene.clipmesh
+    prompt = settings.prompt.strip()
+    objects = list(objects)
+    problems, scene_objects = [], []
+    if not objects:
+        problems.append("no objects are selected")
+    depsgraph = context.evaluated_depsgraph_get()
+    for obj in objects:
+        try:
+            scene_objects.append(scene_object(obj, depsgraph))
+        except ValueError as error:
+            problems.append(str(error))
+    if not problems:
+        try:  # the scene's own checks: a prompt, unique names, something to optimize
+            Scene(scene_objects, prompt)
+        except ValueError as error:
+            problems.append(str(error))
+    if problems:
+        raise StartError("Cannot start: " + "; ".join(problems))
+    preset, overrides = config_overrides(settings)
+    streaming = Streaming(every=settings.update_every)
+    return StartRequest(prompt, scene_objects, preset, overrides, streaming)
