@@ -11,11 +11,11 @@ from __future__ import annotations
 import textwrap
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 
 from .install_job import is_installing
 from .worker_check import running_check
-from .worker_env import ADDON_PACKAGE, worker_settings
+from .worker_env import ADDON_PACKAGE, DEFAULT_HANG_TIMEOUT_S, worker_settings
 
 CHECK_STATES = [
     ("NONE", "Not Checked", "The worker has not been checked yet"),
@@ -61,6 +61,16 @@ class CLIPMESH_AddonPreferences(bpy.types.AddonPreferences):
         subtype="DIR_PATH",
         default="",
     )
+    hang_timeout: IntProperty(
+        name="Worker Timeout",
+        description=(
+            "Seconds without a sign of life after which a running worker counts as hung and is "
+            "ended (the result so far stays)"
+        ),
+        default=int(DEFAULT_HANG_TIMEOUT_S),
+        min=5,
+        soft_max=600,
+    )
     offline: BoolProperty(
         name="Offline",
         description="Never download: use only weights already in the cache",
@@ -82,6 +92,7 @@ class CLIPMESH_AddonPreferences(bpy.types.AddonPreferences):
         col.prop(self, "worker_python")
         col.prop(self, "cache_dir")
         col.prop(self, "offline")
+        col.prop(self, "hang_timeout")
         settings = worker_settings(self)
         layout.label(text=f"Dependencies go to: {settings.site_packages}", icon="FILE_FOLDER")
 

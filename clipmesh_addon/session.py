@@ -15,6 +15,8 @@ ends the run with a message.
 from __future__ import annotations
 
 import logging
+import signal
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -27,11 +29,37 @@ from ..clipmesh.worker.process import StreamEnd, WorkerFault, WorkerProcess
 from . import result_objects
 from .preferences import get_preferences
 from .scene_objects import StartError, start_request
-from .worker_env import WorkerSettings, worker_argv, worker_env, worker_settings
+from .worker_env import (
+    DEFAULT_HANG_TIMEOUT_S,
+    WorkerSettings,
+    worker_argv,
+    worker_env,
+    worker_settings,
+)
 
 __all__ = ["Session", "SessionError", "active_session", "shutdown"]
 
 log = logging.getLogger(__name__)
+
+
+#: Seconds a Stop waits for the worker to finish its iteration before it is ended.
+STOP_GRACE_S = 10.0
+#: Seconds to wait for the exit code of a worker whose output ended.
+_EXIT_WAIT_S = 1.0
+#: Failures the worker reported itself: their message says it all, no log lines needed.
+_NO_LOG_KINDS = frozenset(f"worker:{k}" for k in ("input", "setup", "offline", "memory"))
+
+
+def exit_status(code: int | None) -> str:
+    """How a process ended, for a message: "exit code 1", "exit code -9, SIGKILL"."""
+    if code is None:
+        return "it did not exit and was ended"
+    if code < 0:
+        try:
+            return f"exit code {code}, {signal.Signals(-code).name}"
+        except ValueError:
+            pass
+    return f"exit code {code}"
 
 
 class SessionError(RuntimeError):
@@ -97,6 +125,11 @@ class Session:
     map_size: int
     status: Status = field(default_factory=Status)
     stop_requested: bool = False
+    hang_timeout_s: float = DEFAULT_HANG_TIMEOUT_S
+    # time.monotonic() of the last frame from the worker (its heartbeat comes every few s).
+    heard_at: float = field(default_factory=time.monotonic)
+    # When a Stop that the worker has not answered ends the run regardless.
+    stop_deadline: float | None = None
 
     @classmethod
     def start(
@@ -124,7 +157,8 @@ class Session:
         except OSError as error:
             raise SessionError(f"{error}; set the worker's Python in the preferences") from None
         targets = {i: _Target(o.name) for i, o in enumerate(request.objects) if not o.frozen}
-        session = cls(request, worker, targets, int(request.config["texture_res"]))
+        map_size = int(request.config["texture_res"])
+        session = cls(request, worker, targets, map_size, hang_timeout_s=settings.hang_timeout_s)
         fields, arrays = messages.encode_start(request)
         if not worker.send("start", fields, arrays):
             session._fail("the worker exited before it could be given the scene")
@@ -135,27 +169,41 @@ class Session:
     # Driving
 
     def stop(self) -> None:
-        """Ask the worker to end after the iteration it is in; it then sends the result."""
+        """Ask the worker to end after the iteration it is in; it then sends the result. A
+        worker that has not done so within ``STOP_GRACE_S`` is ended, and the run with it."""
         if self.status.active and not self.stop_requested:
             self.stop_requested = True
+            self.stop_deadline = time.monotonic() + STOP_GRACE_S
             self.status.message = "Stopping after the current iteration..."
             if not self.worker.send("stop"):
-                self._fail("the worker is gone")
+                self._exited()
 
     def pump(self, timeout: float = 0.0) -> bool:
-        """Apply what the worker sent since the last call; True while the run goes on.
-
-        Only the newest ``update`` of a batch is applied (older ones are coalesced away, but
-        maps an older one carried are kept when the newest has none).
-        """
+        """Apply what the worker sent since the last call, and watch that it still lives;
+        True while the run goes on. Nothing escapes: a message that cannot be applied ends the
+        run with a message, and an ended run stays ended."""
         if not self.status.active:
             return False
         items = self.worker.messages(timeout)
+        if items:
+            self.heard_at = time.monotonic()
+        try:
+            self._apply(items)
+        except Exception as error:  # the timer must go on, and the run must not look alive
+            log.exception("applying the worker's messages failed")
+            self._fail(f"cannot apply the worker's message: {type(error).__name__}: {error}")
+        if self.status.active:
+            self._watch(heard=bool(items))
+        return self.status.active
+
+    def _apply(self, items: list) -> None:
+        """Handle ``items`` in order; of consecutive ``update``s only the newest is applied
+        (maps an older one carried are kept when the newest has none)."""
         pending_update: Message | None = None
         pending_maps: dict[str, np.ndarray] = {}
         for item in items:
             if not self.status.active:
-                break
+                return  # a failure is final: nothing after it changes the state or message
             if isinstance(item, Message) and item.type == "update":
                 maps = {k: v for k, v in item.arrays.items() if not k.endswith(".vertices")}
                 pending_maps.update(maps)
@@ -164,12 +212,33 @@ class Session:
             if pending_update is not None:  # keep the order: an update before done or error
                 self._apply_update(pending_update, pending_maps)
                 pending_update, pending_maps = None, {}
-            self._handle(item)
+                if not self.status.active:
+                    return
+            try:
+                self._handle(item)
+            except ProtocolError as error:
+                self._fail(f"the worker sent a malformed {item.type!r} message: {error}")
         if pending_update is not None and self.status.active:
             self._apply_update(pending_update, pending_maps)
-        if self.status.active and not items and self.worker.returncode is not None:
-            self._fail(f"the worker exited unexpectedly (exit code {self.worker.returncode})")
-        return self.status.active
+
+    def _watch(self, heard: bool) -> None:
+        """End a run whose worker died, has not answered a Stop in time, or went silent."""
+        now = time.monotonic()
+        if not heard and self.worker.returncode is not None:
+            self._exited()
+        elif self.stop_deadline is not None and now >= self.stop_deadline:
+            self.worker.close(graceful=False)
+            self._end(
+                "stopped",
+                f"Stopped: the worker did not finish its iteration within {STOP_GRACE_S:.0f} s "
+                "and was ended; the result so far stays",
+            )
+        elif now - self.heard_at > self.hang_timeout_s:
+            self._fail(
+                f"the worker stopped responding (nothing for {now - self.heard_at:.0f} s) and "
+                "was ended; the result so far stays",
+                kind="hung",
+            )
 
     def run_blocking(self, on_status: Callable[[Status], None] | None = None) -> Status:
         """Pump until the run ends (headless: no timers fire there)."""
@@ -193,37 +262,30 @@ class Session:
         if isinstance(item, WorkerFault):
             self._fail(item.message)
         elif isinstance(item, StreamEnd):
-            code = self.worker.returncode
-            self._fail(
-                "the worker exited without finishing"
-                + (f" (exit code {code})" if code is not None else "")
-            )
+            self._exited()
+        elif item.type == "heartbeat":
+            pass  # its arrival is what counts (heard_at)
         elif item.type == "topology":
             self._apply_topology(item)
         elif item.type == "progress":
-            f = item.fields
+            report = messages.decode_progress(item)
             self.status.state = "running"
-            self.status.iteration = int(f.get("iteration", 0))
-            self.status.iterations = int(f.get("iterations", 0))
-            self.status.loss = f.get("loss")
-            self.status.eta_s = f.get("eta_s")
+            self.status.iteration, self.status.iterations = report.iteration, report.iterations
+            self.status.loss, self.status.eta_s = report.loss, report.eta_s
             if not self.stop_requested:
                 self.status.message = ""
         elif item.type == "done":
-            self._apply_update(item, item.arrays)
+            done = messages.decode_done(item, len(self.request.objects))
+            self._apply_states(done.objects)
             if self.status.active:
-                stopped = bool(item.fields.get("stopped"))
-                done = int(item.fields.get("iterations", self.status.iteration))
-                self.status.iteration = done
-                self._end(
-                    "stopped" if stopped else "finished",
-                    f"{'Stopped' if stopped else 'Finished'} after {done} iterations",
-                )
+                self.status.iteration = done.iterations
+                word = "Stopped" if done.stopped else "Finished"
+                self._end(word.lower(), f"{word} after {done.iterations} iterations")
         elif item.type == "error":
-            kind = item.fields.get("kind", "internal")
-            self._fail(str(item.fields.get("message", "unknown error")), kind=kind)
+            error = messages.decode_error(item)
+            self._fail(error.message, kind=f"worker:{error.kind}")
         elif item.type == "log":
-            log.info("worker: %s", item.fields.get("message", ""))
+            log.info("worker: %s", messages.decode_log(item).message)
 
     def _object(self, index: int) -> bpy.types.Object:
         name = self.targets[index].object_name
@@ -235,11 +297,13 @@ class Session:
     def _apply_topology(self, message: Message) -> None:
         try:
             topology = messages.decode_topology(message, len(self.request.objects))
-            for index, (faces, uvs, uv_faces) in topology.items():
+            for index, (n_vertices, faces, uvs, uv_faces) in topology.items():
                 if index not in self.targets:
                     raise ProtocolError(f"topology for object {index}, which is not optimized")
                 obj = self._object(index)
-                mesh = result_objects.attach_result_mesh(obj, faces, uvs, uv_faces)
+                # Sized by the count the worker sends: loose vertices are vertices too.
+                placeholder = np.zeros((n_vertices, 3), dtype=np.float32)
+                mesh = result_objects.attach_result_mesh(obj, faces, uvs, uv_faces, placeholder)
                 material, albedo, normal = result_objects.create_result_material(
                     obj.name, self.map_size, self.map_size
                 )
@@ -251,9 +315,19 @@ class Session:
             self._fail(str(error))
 
     def _apply_update(self, message: Message, maps: dict[str, np.ndarray]) -> None:
+        """Apply an ``update`` with ``maps`` (of it or of older coalesced updates)."""
         try:
             merged = Message(message.type, message.fields, {**message.arrays, **maps})
-            for state in messages.decode_update(merged, len(self.request.objects)):
+            states = messages.decode_update(merged, len(self.request.objects))
+        except ProtocolError as error:
+            self._fail(str(error))
+            return
+        self._apply_states(states)
+
+    def _apply_states(self, states: list[messages.ObjectUpdate]) -> None:
+        """Vertices and maps onto the result meshes and images."""
+        try:
+            for state in states:
                 target = self.targets.get(state.index)
                 if target is None or not target.mesh_name:
                     raise ProtocolError(f"an update for object {state.index} before its topology")
@@ -289,13 +363,20 @@ class Session:
             log.warning("could not pack the generated maps: %s", error)
         self.worker.close()
 
+    def _exited(self) -> None:
+        """The worker's output ended without ``done`` or ``error``: it crashed or was killed."""
+        code = self.worker.wait(_EXIT_WAIT_S)
+        self._fail(f"the worker exited unexpectedly ({exit_status(code)})")
+
     def _fail(self, reason: str, kind: str = "internal") -> None:
+        """End the run as failed (once: a later failure does not replace the first). A worker
+        that reported the error itself is exiting already; any other is ended at once."""
         if not self.status.active:
             return
-        self.worker.close()
+        self.worker.close(graceful=kind.startswith("worker:"))
         tail = self.worker.log_tail(8)
         text = f"Generation failed: {reason}"
-        if tail and kind not in ("input", "setup", "offline", "memory"):
+        if tail and kind not in _NO_LOG_KINDS:
             text += "\nLast worker log lines:\n" + "\n".join(tail)
         self._end("failed", text)
 

@@ -31,6 +31,7 @@ USER_DIR_ENV = "CLIPMESH_USER_DIR"
 
 __all__ = [
     "ADDON_PACKAGE",
+    "DEFAULT_HANG_TIMEOUT_S",
     "WorkerPreferences",
     "WorkerSettings",
     "extension_root",
@@ -40,6 +41,12 @@ __all__ = [
     "worker_env",
     "worker_settings",
 ]
+
+
+#: Seconds of silence after which a worker counts as hung: longer than any legitimate gap
+#: between two frames, since the worker's heartbeat thread sends one every few seconds even
+#: while torch imports or a model loads from a slow disk.
+DEFAULT_HANG_TIMEOUT_S = 60.0
 
 
 @dataclass
@@ -52,12 +59,16 @@ class WorkerSettings:
         offline: never touch the network (``HF_HUB_OFFLINE=1``).
         site_packages: the folder "Install Dependencies" installs into for this interpreter;
             used only when it exists. Empty: none.
+        hang_timeout_s: seconds without a frame (the worker sends a heartbeat every
+            ``HEARTBEAT_INTERVAL_S``, also while it loads models) after which a run's worker
+            counts as hung and is ended.
     """
 
     python: str
     cache_dir: str
     offline: bool
     site_packages: str
+    hang_timeout_s: float = DEFAULT_HANG_TIMEOUT_S
 
 
 def extension_root() -> Path:
@@ -114,6 +125,7 @@ class WorkerPreferences(Protocol):
     worker_python: str
     cache_dir: str
     offline: bool
+    hang_timeout: int
 
 
 def _user_path(path: str) -> str:
@@ -129,7 +141,9 @@ def worker_settings(prefs: WorkerPreferences | None) -> WorkerSettings:
     loaded without being enabled, e.g. headless) the defaults: Blender's own Python, the
     standard cache, online."""
     python, cache_dir, offline = sys.executable, "", False
+    hang_timeout_s = DEFAULT_HANG_TIMEOUT_S
     if prefs is not None:
+        hang_timeout_s = float(prefs.hang_timeout)
         if prefs.worker_python.strip():
             python = _user_path(prefs.worker_python.strip())
         if prefs.cache_dir.strip():
@@ -140,6 +154,7 @@ def worker_settings(prefs: WorkerPreferences | None) -> WorkerSettings:
         cache_dir=cache_dir,
         offline=offline,
         site_packages=str(site_packages_dir(python)),
+        hang_timeout_s=hang_timeout_s,
     )
 
 

@@ -58,6 +58,12 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     parser.add_argument("--python", help="the worker's Python (default: the preferences')")
     parser.add_argument("--offline", action="store_true", help="never download weights")
     parser.add_argument("--cache-dir", help="where model weights are cached")
+    parser.add_argument(
+        "--worker-timeout",
+        type=float,
+        help="seconds without a sign of life after which the worker counts as hung and is "
+        "ended (default: the preferences', 60)",
+    )
     # Blender passes the script's own arguments after "--"; plain Python passes them directly.
     return parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])
 
@@ -203,6 +209,8 @@ def run(args: argparse.Namespace, extension) -> int:
         settings.offline = True
     if args.cache_dir:
         settings.cache_dir = args.cache_dir
+    if args.worker_timeout is not None:
+        settings.hang_timeout_s = args.worker_timeout
     try:
         session = session_module.Session.start(bpy.context, objects, settings)
     except session_module.SessionError as error:

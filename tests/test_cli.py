@@ -2,6 +2,7 @@
 and `python -m clipmesh.bench subdivision --json`."""
 
 import json
+import logging
 import os
 import subprocess
 import sys
@@ -218,3 +219,30 @@ def test_a_bad_camera_range_is_a_usage_error(capsys, options, message):
         main(["generate", "--prompt", "a cube", "--out", "unused", *options])
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_generate_offline_never_downloads(tmp_path, monkeypatch, caplog):
+    """``--offline`` means what the headless script's does (HF_HUB_OFFLINE=1): weights missing
+    from the cache are an offline error at once, and nothing tries the network."""
+    import socket
+
+    from clipmesh.__main__ import main
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "0")  # downloads allowed; restored after the test
+    monkeypatch.setattr("huggingface_hub.constants.HF_HUB_CACHE", str(tmp_path / "hf"))
+    attempts = []
+
+    def connect(sock, address):
+        attempts.append(address)
+        raise OSError("no network in this test")
+
+    monkeypatch.setattr(socket.socket, "connect", connect)
+    monkeypatch.setattr(socket.socket, "connect_ex", connect)
+    out = tmp_path / "out"
+    args = ["generate", "--offline", "--prompt", "a chair", "--preset", "draft", "--out", str(out)]
+    with caplog.at_level(logging.ERROR, logger="clipmesh"):
+        assert main(args) == 2
+    assert attempts == []
+    (error,) = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
+    assert "Cannot load CLIP model 'ViT-B-32'" in error
+    assert "(HF_HUB_OFFLINE=1 is set)" in error

@@ -417,3 +417,31 @@ def test_local_weights_file_loads_identically(tmp_path: Path, suffix: str) -> No
         assert not torch.allclose(
             other.encode_images(images)[0], reference.encode_images(images)[0]
         )
+
+
+def test_the_load_log_says_where_the_weights_came_from(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A shipped model carries its weights in its folder: the log names that folder, not
+    "random weights" (issue 15); "random weights" only where they are."""
+    from safetensors.torch import save_file
+    from tiny_clip import write_tiny_model_dir
+
+    from clipmesh.guidance.shipped import shipped_model_dir
+
+    model, _ = make_tiny_clip(seed=3)
+    weights = tmp_path / "tiny.safetensors"
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, weights)
+    folder = write_tiny_model_dir(tmp_path / "folder")
+    specs = [
+        (ModelSpec("offline-shapes", None), str(shipped_model_dir("offline-shapes"))),
+        (ModelSpec(folder, None), folder.removeprefix("local-dir:")),
+        (ModelSpec(TINY_MODEL_NAME, str(weights)), str(weights)),
+        (ModelSpec(TINY_MODEL_NAME, None), "random weights"),
+    ]
+    for spec, source in specs:
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger=clip.__name__):
+            clip.load_model(spec, offline=True)
+        (line,) = [r.getMessage() for r in caplog.records if r.name == clip.__name__]
+        assert line.startswith(f"Loaded CLIP {spec.name} ({source}) on cpu: input ")

@@ -9,6 +9,7 @@ import struct
 import subprocess
 import sys
 import threading
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -17,8 +18,13 @@ import pytest
 from clipmesh import protocol
 from clipmesh.protocol import (
     ARRAY_DTYPES,
+    BLENDER_TO_WORKER,
+    MAX_ARRAY_BYTES,
+    MAX_FRAME_BYTES,
+    MAX_JSON_DEPTH,
     MESSAGE_TYPES,
     PROTOCOL_VERSION,
+    WORKER_TO_BLENDER,
     MessageReader,
     ProtocolError,
     encode,
@@ -358,6 +364,147 @@ def test_too_many_arrays_refused():
     with pytest.raises(ProtocolError, match="65 arrays in one frame, over the limit of 64"):
         read_message(io.BytesIO(raw_frame(good_header(arrays=entries))))
     assert read_message(io.BytesIO(raw_frame(good_header(arrays=entries[:64])))) is not None
+
+
+# --- hostile headers (issue 15) ------------------------------------------------------------
+
+
+def header_text(**fields) -> bytes:
+    """A good header with ``fields`` spliced in as raw JSON text (values json cannot write)."""
+    header = good_header(arrays=[])
+    text = json.dumps(header)[:-1]
+    return (text + "".join(f', "{k}": {v}' for k, v in fields.items()) + "}").encode()
+
+
+@pytest.mark.parametrize(
+    ("header", "pattern"),
+    [
+        # Python's json raises a bare ValueError past 4300 digits (finding 3)...
+        (header_text(seed="9" * 5000), "integer of 5000 digits, over the limit of 40"),
+        # ...and converts anything shorter in quadratic time: the limit comes before int().
+        (header_text(seed="-" + "9" * 4000), "integer of 4001 digits"),
+        (header_text(v="1" + "0" * 60), "integer of 61 digits"),
+        (header_text(loss="1e999"), "out of a double's range"),
+        (header_text(loss="-1e400"), "out of a double's range"),
+        (header_text(x="[" * 40 + "]" * 40), f"nests deeper than {MAX_JSON_DEPTH} levels"),
+        (header_text(x='{"a": ' * 40 + "1" + "}" * 40), "nests deeper"),
+        (header_text(name='"\\ud800"'), "not valid Unicode"),
+        (header_text(**{"\\udfff": "1"}), "not valid Unicode"),
+    ],
+    ids=["5000-digits", "4000-digits", "long-version", "inf", "-inf", "deep-list", "deep-dict",
+         "surrogate", "surrogate-key"],
+)  # fmt: skip
+def test_hostile_json_is_a_protocol_error(header, pattern):
+    with pytest.raises(ProtocolError, match=pattern):
+        read_message(io.BytesIO(raw_frame(header)))
+
+
+def test_json_within_the_limits_is_accepted():
+    header = header_text(seed="-" + "9" * 39, loss="1e308", x="[" * 30 + "]" * 30)
+    got = read_message(io.BytesIO(raw_frame(header)))
+    assert got.fields["seed"] == -int("9" * 39) and got.fields["loss"] == 1e308
+
+
+@pytest.mark.parametrize(
+    "shape",
+    [[2**63, 0], [0, 2**63], [2**40, 2**40, 0], [2**31, 0, 2**31], [MAX_ARRAY_BYTES, 0]],
+)
+def test_an_empty_array_with_a_shape_numpy_cannot_build_is_refused(shape):
+    """Finding 3: ``[2**63, 0]`` has 0 bytes, so the byte limits pass it, and numpy's reshape
+    then raised a bare ValueError (or OverflowError)."""
+    frame = raw_frame(good_header(arrays=[entry(shape=shape, nbytes=0)]))
+    with pytest.raises(ProtocolError, match="empty, but its other dimensions are over"):
+        read_message(io.BytesIO(frame))
+
+
+def test_empty_arrays_with_sane_shapes_still_arrive():
+    arrays = {"faces": np.zeros((0, 3), np.int32), "big": np.zeros((0, 2**20), np.uint8)}
+    got = read_message(io.BytesIO(encode("update", {}, arrays)))
+    assert got.arrays["faces"].shape == (0, 3) and got.arrays["big"].shape == (0, 2**20)
+
+
+def test_the_arrays_of_a_frame_are_bounded_together_before_any_is_read():
+    """Finding 7: 64 arrays of 1 GiB each passed every per-array check."""
+    gib = [entry(name=f"a{i}", shape=[2**28], nbytes=2**30) for i in range(64)]
+    header = json.dumps(good_header(arrays=gib)).encode()
+    stream = RecordingStream(raw_frame(header, bytes(1000)))
+    with pytest.raises(ProtocolError, match=r"68719476736 bytes together, over the limit"):
+        read_message(stream)
+    assert sum(stream.requested) == 4 + len(header)
+    # The total is a limit of its own, below the per-array limit times the array count.
+    assert MAX_FRAME_BYTES < protocol.MAX_ARRAYS * MAX_ARRAY_BYTES
+    small = [entry(name=f"a{i}", shape=[4], nbytes=16) for i in range(3)]
+    with pytest.raises(ProtocolError, match="48 bytes together, over the limit of 47"):
+        read_message(io.BytesIO(raw_frame(good_header(arrays=small), bytes(48))), max_frame=47)
+    reader = MessageReader(
+        io.BytesIO(raw_frame(good_header(arrays=small), bytes(48))), max_frame=47
+    )
+    with pytest.raises(ProtocolError, match="per frame"):
+        reader.read()
+
+
+def test_encode_refuses_a_frame_over_the_total():
+    arrays = {f"a{i}": np.zeros(4, np.float32) for i in range(3)}
+    with pytest.raises(ProtocolError, match="48 bytes together, over the limit of 47"):
+        encode("update", {}, arrays, max_frame=47)
+    assert len(encode("update", {}, arrays, max_frame=48)) > 48
+
+
+#: What reading a truncated frame may cost beyond the bytes it carried: the buffer grows by a
+#: quarter of what arrived (at least one 1 MiB chunk), and tracemalloc counts a little more.
+TRUNCATED_OVERHEAD = 1.25
+
+
+def test_a_truncated_frame_costs_what_it_carried_not_what_it_declared():
+    """Finding 7: a frame that declares 1 GiB and ends after 8 MiB allocated the 1 GiB."""
+    carried = 8 << 20
+    big = entry(shape=[2**28], nbytes=2**30)  # exactly the per-array limit
+    stream = io.BytesIO(raw_frame(good_header(arrays=[big]), bytes(carried)))
+    tracemalloc.start()
+    try:
+        with pytest.raises(ProtocolError, match=f"expected 1073741824 bytes, got {carried}"):
+            read_message(stream)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < TRUNCATED_OVERHEAD * carried + (2 << 20), peak
+
+
+def test_a_large_array_read_in_chunks_arrives_whole_and_costs_its_size():
+    """The growing buffer: every byte in place, no second copy at the end."""
+    values = np.random.default_rng(3).standard_normal((3 << 20, 3)).astype(np.float32)  # 36 MiB
+    stream = io.BytesIO(encode("update", {}, {"v": values, "w": values[:5]}))
+    tracemalloc.start()
+    try:
+        got = read_message(stream)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    np.testing.assert_array_equal(got.arrays["v"], values)
+    np.testing.assert_array_equal(got.arrays["w"], values[:5])
+    assert got.arrays["v"].flags.writeable and got.arrays["v"].flags.c_contiguous
+    assert peak < 1.1 * values.nbytes, peak
+
+
+def test_messages_quote_hostile_values_briefly():
+    frame = raw_frame(good_header(arrays=[entry(dtype="x" * 100_000)]))
+    with pytest.raises(ProtocolError) as info:
+        read_message(io.BytesIO(frame))
+    assert "dtype 'xxx" in str(info.value) and len(str(info.value)) < 300
+
+
+def test_encode_refuses_text_that_is_not_unicode():
+    with pytest.raises(ProtocolError, match="not valid Unicode"):
+        encode("log", {"message": "bad \ud800 name"})
+
+
+def test_heartbeat_goes_from_the_worker_to_blender_only():
+    frame = encode("heartbeat")
+    got = read_message(io.BytesIO(frame), types=WORKER_TO_BLENDER)
+    assert got == protocol.Message("heartbeat", {}, {})
+    assert "heartbeat" not in BLENDER_TO_WORKER
+    with pytest.raises(ProtocolError, match="unknown message type 'heartbeat'"):
+        read_message(io.BytesIO(frame), types=BLENDER_TO_WORKER)
 
 
 # --- encode errors ---------------------------------------------------------------------------

@@ -144,8 +144,9 @@ class Child:
 
 
 def frames(messages: list[Message]) -> list[Message]:
-    """Without the ``log`` messages."""
-    return [m for m in messages if m.type != "log"]
+    """Without the ``log`` and ``heartbeat`` messages: sent from other threads, they come
+    in at any point of a run."""
+    return [m for m in messages if m.type not in ("log", "heartbeat")]
 
 
 # --------------------------------------------------------------------------------------------
@@ -209,14 +210,15 @@ def test_topology_and_updates_hold_only_the_optimized_object(full_run, reference
     snapshots, _ = reference
     topology = decode_topology(next(m for m in messages if m.type == "topology"), 2)
     assert list(topology) == [0]  # the frozen ground is not streamed
-    faces, uvs, uv_faces = topology[0]
+    n_vertices, faces, uvs, uv_faces = topology[0]
     ref = snapshots[2][0]
+    assert n_vertices == len(ref.vertices)
     assert np.array_equal(faces, ref.faces) and np.array_equal(uv_faces, ref.uv_faces)
     assert np.allclose(uvs, ref.uvs, atol=1e-6)
     for update in (m for m in messages if m.type in ("update", "done")):
         states = decode_update(update, 2)
         assert [s.index for s in states] == [0]
-        assert len(states[0].vertices) == faces.max() + 1
+        assert len(states[0].vertices) == n_vertices
 
 
 def test_vertices_come_back_in_object_space(full_run, reference):

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 from pathlib import Path
 
 from ..geometry import triangulate_loops
@@ -83,6 +84,11 @@ def add_parser(subparsers) -> None:
     add_range_options(parser)
     parser.add_argument("--device", help="auto (default), cpu, cuda or mps")
     parser.add_argument(
+        "--offline",
+        action="store_true",
+        help="never download weights: only cached and local ones (sets HF_HUB_OFFLINE=1)",
+    )
+    parser.add_argument(
         "--prior",
         metavar="FILE",
         dest="prior_checkpoint",
@@ -151,6 +157,11 @@ def build_scene(prompt: str, meshes: list[Path], frozen: list[Path]) -> Scene:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.offline:
+        # What the headless script's --offline sets for the worker. The environment, before
+        # the engine is imported: the guidance reads it whenever it resolves weights, and
+        # huggingface_hub (imported with the guidance, below) once, at its import.
+        os.environ["HF_HUB_OFFLINE"] = "1"
     from tqdm import tqdm
 
     from ..guidance import OfflineError

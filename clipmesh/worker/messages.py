@@ -21,10 +21,12 @@ Blender -> worker
 
 Worker -> Blender (vertices come back in each object's local space, maps in Blender's pixel
 layout, so that applying them is one ``foreach_set`` each)
-    ``topology``: ``objects`` (indices of the optimized objects); per object ``faces`` [F,3]
-    int32, ``uvs`` [T,2] float32, ``uv_faces`` [F,3] int32 of the rendered mesh. Sent once,
-    before the first ``update``. At every report the worker sends ``update`` before
-    ``progress``, so the iteration shown is never ahead of the mesh shown.
+    ``topology``: ``objects`` (indices of the optimized objects) and ``vertex_counts`` (the
+    vertex count of each one's rendered mesh, in the same order: loose vertices count too, so
+    it may exceed the largest face index); per object ``faces`` [F,3] int32, ``uvs`` [T,2]
+    float32, ``uv_faces`` [F,3] int32 of the rendered mesh. Sent once, before the first
+    ``update``. At every report the worker sends ``update`` before ``progress``, so the
+    iteration shown is never ahead of the mesh shown.
     ``progress``: ``iteration``, ``iterations``, ``loss``, ``parts``, ``elapsed_s``, ``eta_s``.
     ``update``: ``iteration``, ``objects``; per object ``vertices`` [N,3] float32 and, every
     ``Streaming.maps_every`` updates, ``albedo`` and ``normal`` [h,w,4] float32 pixels.
@@ -34,12 +36,23 @@ layout, so that applying them is one ``foreach_set`` each)
     Python lacks a dependency; ``offline``: weights missing offline; ``numerical``;
     ``internal``: a bug, with its ``traceback``).
     ``log``: ``level``, ``message``.
+    ``heartbeat``: no fields, no arrays. The worker sends one every
+    :data:`HEARTBEAT_INTERVAL_S` seconds from a thread of its own, also while it loads models
+    or compiles; Blender declares the worker hung when none (nor any other frame) arrives
+    within its timeout.
+
+Every ``decode_*`` function treats the message as hostile: a field of the wrong JSON type, an
+index or count out of its bounds, an array of the wrong dtype or shape, NaN or infinity where
+values are applied are all a ``ProtocolError`` saying which field of which object. Fields a
+message does not define are ignored (a newer sender may add some); the defined ones have no
+defaults on the wire.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -48,9 +61,22 @@ from ..protocol import Message, ProtocolError
 from ..scene import SceneObject
 
 __all__ = [
+    "HEARTBEAT_INTERVAL_S",
+    "MAX_ITERATIONS",
+    "MAX_LEVEL",
+    "MAX_MAP_SIDE",
+    "MAX_RESULT_VERTICES",
+    "DoneReport",
+    "ErrorReport",
+    "LogRecord",
     "ObjectUpdate",
+    "ProgressReport",
     "StartRequest",
     "Streaming",
+    "decode_done",
+    "decode_error",
+    "decode_log",
+    "decode_progress",
     "decode_start",
     "decode_topology",
     "decode_update",
@@ -59,6 +85,29 @@ __all__ = [
     "encode_update",
     "pixels_from_map",
 ]
+
+#: Seconds between two ``heartbeat`` frames of the worker.
+HEARTBEAT_INTERVAL_S = 2.0
+
+#: Largest vertex count of a result mesh. Blender allocates the mesh from the topology message
+#: alone, before any vertex arrives: 16.7 M vertices is far beyond any generated mesh, and a
+#: hostile count of 2**31 would otherwise cost tens of gigabytes there.
+MAX_RESULT_VERTICES = 1 << 24
+
+#: Largest side of a streamed or final map in pixels (Blender's images go to 65536; a side
+#: over 16384 could only be a sliver within the protocol's 1 GiB per array).
+MAX_MAP_SIDE = 1 << 14
+
+#: Largest iteration count in a message: Blender's int properties are 32-bit.
+MAX_ITERATIONS = 2**31 - 1
+
+#: Largest limit-surface level of one object on the wire. Blender's own property stops at 3;
+#: each level quadruples the rendered triangles, so a hostile level would exhaust the worker.
+MAX_LEVEL = 6
+
+# Elements checked for finiteness per step: np.isfinite on a whole 1 GiB map would allocate a
+# 256 MiB boolean array first.
+_FINITE_BLOCK = 1 << 20
 
 
 @dataclass
@@ -111,13 +160,134 @@ class ObjectUpdate:
     normal: np.ndarray | None = None
 
 
+@dataclass
+class ProgressReport:
+    """A ``progress`` message. Numbers the worker could not give (NaN on its side) are None."""
+
+    iteration: int
+    iterations: int
+    loss: float | None
+    parts: dict[str, float | None]
+    elapsed_s: float | None
+    eta_s: float | None
+
+
+@dataclass
+class DoneReport:
+    """A ``done`` message: the final state of each optimized object and how the run ended.
+
+    Attributes:
+        iteration: the iteration of the state sent (as in ``update``).
+        iterations: how many iterations ran.
+        stopped: whether the user stopped the run.
+        objects: the final states, maps at full resolution.
+    """
+
+    iteration: int
+    iterations: int
+    stopped: bool
+    objects: list[ObjectUpdate]
+
+
+@dataclass
+class ErrorReport:
+    """An ``error`` message: ``kind`` (see the module's list), its text, and a traceback for
+    internal errors."""
+
+    kind: str
+    message: str
+    traceback: str | None
+
+
+@dataclass
+class LogRecord:
+    """A ``log`` message: the level's name (``INFO``, ``WARNING``...) and the line."""
+
+    level: str
+    message: str
+
+
+# --------------------------------------------------------------------------------------------
+# Checks of JSON values and arrays
+
+
+def _short(value: Any) -> str:
+    """``repr(value)``, cut short: a hostile field may hold a megabyte."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_int(value: Any) -> bool:
+    # JSON true/false decode to bool, an int subclass: never a count or an index.
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    """A finite JSON number (not a bool); an int must also convert to a float."""
+    if _is_int(value):
+        return abs(value) <= 2**1023  # float() of a larger int raises OverflowError
+    return isinstance(value, float) and math.isfinite(value)
+
+
+def _is_count(value: Any) -> bool:
+    return _is_int(value) and 0 <= value <= MAX_ITERATIONS
+
+
+def _is_optional_number(value: Any) -> bool:
+    return value is None or _is_number(value)
+
+
+def _is_str_list(value: Any) -> bool:
+    return isinstance(value, list) and all(isinstance(v, str) for v in value)
+
+
+def _is_matrix4(value: Any) -> bool:
+    return (
+        isinstance(value, list)
+        and len(value) == 4
+        and all(
+            isinstance(row, list) and len(row) == 4 and all(_is_number(x) for x in row)
+            for row in value
+        )
+    )
+
+
+def _is_level(value: Any) -> bool:
+    # A negative level passes here so that SceneObject refuses it naming the object.
+    return value is None or (_is_int(value) and value <= MAX_LEVEL)
+
+
+def _get(
+    fields: Mapping[str, Any], key: str, ok: Callable[[Any], bool], expected: str, what: str
+) -> Any:
+    """``fields[key]``, which must be present and pass ``ok``; ``expected`` says what passes."""
+    if key not in fields:
+        raise ProtocolError(f"{what} lacks {key!r}")
+    value = fields[key]
+    if not ok(value):
+        raise ProtocolError(f"{what}: {key!r} must be {expected}, got {_short(value)}")
+    return value
+
+
 def _index_list(value: Any, n: int, what: str) -> list[int]:
-    if not isinstance(value, list) or not all(isinstance(i, int) for i in value):
+    """Distinct object indices in 0..n-1."""
+    if not isinstance(value, list) or not all(_is_int(i) for i in value):
         raise ProtocolError(f"{what}: 'objects' must be a list of object indices")
     bad = [i for i in value if not 0 <= i < n]
     if bad:
-        raise ProtocolError(f"{what}: object indices {bad} out of range (0..{n - 1})")
+        raise ProtocolError(f"{what}: object indices {_short(bad)} out of range (0..{n - 1})")
+    if len(set(value)) != len(value):
+        raise ProtocolError(f"{what}: 'objects' lists an object twice: {_short(value)}")
     return value
+
+
+def _all_finite(array: np.ndarray) -> bool:
+    """Whether every value is finite, in blocks (bounded scratch memory)."""
+    flat = array.reshape(-1)
+    return all(
+        np.isfinite(flat[start : start + _FINITE_BLOCK]).all()
+        for start in range(0, flat.size, _FINITE_BLOCK)
+    )
 
 
 def _array(message: Message, name: str, dtype: str, shape: Sequence[int | None]) -> np.ndarray:
@@ -138,6 +308,13 @@ def _array(message: Message, name: str, dtype: str, shape: Sequence[int | None])
 
 def _optional(message: Message, name: str, dtype: str, shape: Sequence[int | None]):
     return _array(message, name, dtype, shape) if name in message.arrays else None
+
+
+def _finite_array(array: np.ndarray, name: str) -> np.ndarray:
+    """``array``, refused if it holds NaN or infinity (Blender would show it as it is)."""
+    if not _all_finite(array):
+        raise ProtocolError(f"array {name!r} holds NaN or infinite values")
+    return array
 
 
 # --------------------------------------------------------------------------------------------
@@ -183,58 +360,69 @@ def encode_start(request: StartRequest) -> tuple[dict[str, Any], dict[str, np.nd
     return fields, arrays
 
 
-def _field(fields: Mapping[str, Any], key: str, kind: type | tuple[type, ...], what: str) -> Any:
-    """``fields[key]``, which must be present and of ``kind``."""
-    if key not in fields:
-        raise ProtocolError(f"start message: {what} lacks {key!r}")
-    value = fields[key]
-    if not isinstance(value, kind):
-        raise ProtocolError(f"start message: {what} has a bad {key!r}: {value!r:.80}")
-    return value
+def _object_fields(i: int, fields: Any) -> dict[str, Any]:
+    """The JSON fields of object ``i``, each checked for its type before any is used."""
+    what = f"start message: object {i}"
+    if not isinstance(fields, dict):
+        raise ProtocolError(f"{what} must be a JSON object, got {_short(fields)}")
+    return {
+        "name": _get(fields, "name", lambda v: isinstance(v, str), "a string", what),
+        "trainable": _get(fields, "trainable", _is_str_list, "a list of strings", what),
+        "transform": _get(fields, "transform", _is_matrix4, "4 rows of 4 numbers", what),
+        "prompt": _get(
+            fields, "prompt", lambda v: v is None or isinstance(v, str), "a string or null", what
+        ),
+        "level": _get(fields, "level", _is_level, f"an integer up to {MAX_LEVEL} or null", what),
+    }
 
 
-def _decode_object(message: Message, i: int, fields: Mapping[str, Any]) -> SceneObject:
-    what = f"object {i}"
-    trainable = _field(fields, "trainable", list, what)
-    if not all(isinstance(part, str) for part in trainable):
-        raise ProtocolError(f"start message: {what}: 'trainable' must be a list of names")
+def _decode_object(message: Message, i: int, fields: dict[str, Any]) -> SceneObject:
     faces = _array(message, f"{i}.faces", "int32", (None, 3))
-    # SceneObject checks the rest (names, transform, mesh, UVs, maps, level): one place.
-    return SceneObject(
-        name=_field(fields, "name", str, what),
-        vertices=_array(message, f"{i}.vertices", "float64", (None, 3)),
-        faces=faces.astype(np.int64),
-        uvs=_optional(message, f"{i}.uvs", "float32", (None, 2)),
-        uv_faces=_optional(message, f"{i}.uv_faces", "int32", (len(faces), 3)),
-        albedo=_optional(message, f"{i}.albedo", "float32", (None, None, 4)),
-        normal_map=_optional(message, f"{i}.normal_map", "float32", (None, None, 3)),
-        transform=_field(fields, "transform", list, what),
-        trainable=trainable,
-        prompt=_field(fields, "prompt", (str, type(None)), what),
-        level=_field(fields, "level", (int, type(None)), what),
-    )
+    arrays = {
+        "vertices": _array(message, f"{i}.vertices", "float64", (None, 3)),
+        "faces": faces.astype(np.int64),
+        "uvs": _optional(message, f"{i}.uvs", "float32", (None, 2)),
+        "uv_faces": _optional(message, f"{i}.uv_faces", "int32", (len(faces), 3)),
+        "albedo": _optional(message, f"{i}.albedo", "float32", (None, None, 4)),
+        "normal_map": _optional(message, f"{i}.normal_map", "float32", (None, None, 3)),
+    }
+    # SceneObject checks the values (mesh, UVs, maps, transform, parts, level): one place.
+    try:
+        return SceneObject(**fields, **arrays)
+    except ValueError:
+        raise  # its own checks (MeshError among them), naming the object
+    except Exception as error:
+        # Every field's type was checked above, so this is a gap in those checks; it is still
+        # the sender's input, and must reach the worker's caller as a protocol error.
+        raise ProtocolError(
+            f"start message: object {i} ({fields['name']!r}): {type(error).__name__}: {error}"
+        ) from error
 
 
 def decode_start(message: Message) -> StartRequest:
     """The :class:`StartRequest` of a ``start`` message.
 
     Raises:
-        ProtocolError: for a malformed message; ``ValueError`` (``MeshError`` among them),
-            naming the object, for an object its own checks refuse.
+        ProtocolError: for a malformed message (a field missing or of the wrong JSON type, an
+            array missing or of the wrong dtype or shape, a level over :data:`MAX_LEVEL`).
+        ValueError: (``MeshError`` among them) for an object its own checks refuse; the
+            message starts with ``object '<name>': ``.
     """
     f = message.fields
-    prompt = _field(f, "prompt", str, "the message")
-    objects = _field(f, "objects", list, "the message")
-    config = _field(f, "config", dict, "the message")
-    streaming = _field(f, "streaming", dict, "the message")
+    what = "start message"
+    prompt = _get(f, "prompt", lambda v: isinstance(v, str), "a string", what)
+    preset = _get(f, "preset", lambda v: isinstance(v, str), "a string", what)
+    config = _get(f, "config", lambda v: isinstance(v, dict), "an object", what)
+    streaming = _get(f, "streaming", lambda v: isinstance(v, dict), "an object", what)
+    objects = _get(f, "objects", lambda v: isinstance(v, list), "a list", what)
+    known = {f.name for f in fields(Streaming)}
     try:
-        streaming = Streaming(**streaming)
-    except TypeError as error:
+        streaming = Streaming(**{k: v for k, v in streaming.items() if k in known})
+    except ValueError as error:
         raise ProtocolError(f"start message: bad 'streaming': {error}") from None
-    if not all(isinstance(o, dict) for o in objects):
-        raise ProtocolError("start message: 'objects' must be a list of objects")
-    decoded = [_decode_object(message, i, o) for i, o in enumerate(objects)]
-    preset = _field(f, "preset", str, "the message")
+    # All types first: a bad field of the last object is refused before any mesh is checked.
+    checked = [_object_fields(i, o) for i, o in enumerate(objects)]
+    decoded = [_decode_object(message, i, o) for i, o in enumerate(checked)]
     return StartRequest(prompt, decoded, preset, config, streaming)
 
 
@@ -243,31 +431,51 @@ def decode_start(message: Message) -> StartRequest:
 
 
 def encode_topology(
-    meshes: Mapping[int, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    meshes: Mapping[int, tuple[int, np.ndarray, np.ndarray, np.ndarray]],
 ) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
-    """(fields, arrays) of ``topology``: object index -> (faces [F,3], uvs [T,2], uv_faces)."""
+    """(fields, arrays) of ``topology``: object index -> (vertex count, faces [F,3], uvs [T,2],
+    uv_faces [F,3])."""
     arrays = {}
-    for i, (faces, uvs, uv_faces) in meshes.items():
+    for i, (_, faces, uvs, uv_faces) in meshes.items():
         arrays[f"{i}.faces"] = np.asarray(faces, dtype=np.int32)
         arrays[f"{i}.uvs"] = np.asarray(uvs, dtype=np.float32)
         arrays[f"{i}.uv_faces"] = np.asarray(uv_faces, dtype=np.int32)
-    return {"objects": list(meshes)}, arrays
+    counts = [int(mesh[0]) for mesh in meshes.values()]
+    return {"objects": list(meshes), "vertex_counts": counts}, arrays
 
 
 def decode_topology(
     message: Message, n_objects: int
-) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Object index -> (faces, uvs, uv_faces) of a ``topology`` message."""
+) -> dict[int, tuple[int, np.ndarray, np.ndarray, np.ndarray]]:
+    """Object index -> (vertex count, faces, uvs, uv_faces) of a ``topology`` message.
+
+    Every count is checked against :data:`MAX_RESULT_VERTICES` before any array is looked at,
+    and every index against the count it refers to, so that the mesh Blender allocates from
+    this message is the size the message says and no more.
+    """
+    what = "topology message"
+    indices = _index_list(message.fields.get("objects"), n_objects, what)
+    counts = message.fields.get("vertex_counts")
+    if not isinstance(counts, list) or len(counts) != len(indices):
+        raise ProtocolError(f"{what}: 'vertex_counts' must be a list, one count per object")
+    for i, count in zip(indices, counts, strict=True):
+        if not _is_int(count) or not 0 <= count <= MAX_RESULT_VERTICES:
+            raise ProtocolError(
+                f"{what}: object {i} has vertex count {_short(count)}, not an integer in "
+                f"0..{MAX_RESULT_VERTICES}"
+            )
     result = {}
-    for i in _index_list(message.fields.get("objects"), n_objects, "topology message"):
+    for i, n_vertices in zip(indices, counts, strict=True):
         faces = _array(message, f"{i}.faces", "int32", (None, 3))
-        uvs = _array(message, f"{i}.uvs", "float32", (None, 2))
+        uvs = _finite_array(_array(message, f"{i}.uvs", "float32", (None, 2)), f"{i}.uvs")
         uv_faces = _array(message, f"{i}.uv_faces", "int32", (len(faces), 3))
-        if faces.size and faces.min() < 0:
-            raise ProtocolError(f"topology of object {i} has negative vertex indices")
+        if faces.size and (faces.min() < 0 or faces.max() >= n_vertices):
+            raise ProtocolError(
+                f"topology of object {i}: vertex indices out of range 0..{n_vertices - 1}"
+            )
         if uv_faces.size and (uv_faces.min() < 0 or uv_faces.max() >= len(uvs)):
             raise ProtocolError(f"topology of object {i}: UV indices out of range")
-        result[i] = (faces, uvs, uv_faces)
+        result[i] = (n_vertices, faces, uvs, uv_faces)
     return result
 
 
@@ -299,16 +507,99 @@ def encode_update(
     return {"iteration": int(iteration), "objects": indices}, arrays
 
 
+def _pixels(message: Message, name: str) -> np.ndarray | None:
+    """The optional [h,w,4] float32 map ``name``: sides in 1..MAX_MAP_SIDE, values finite."""
+    pixels = _optional(message, name, "float32", (None, None, 4))
+    if pixels is None:
+        return None
+    h, w = pixels.shape[:2]
+    if not (1 <= h <= MAX_MAP_SIDE and 1 <= w <= MAX_MAP_SIDE):
+        raise ProtocolError(f"map {name!r} is {h}x{w}, sides must be in 1..{MAX_MAP_SIDE}")
+    return _finite_array(pixels, name)
+
+
 def decode_update(message: Message, n_objects: int) -> list[ObjectUpdate]:
-    """The objects of an ``update`` or ``done`` message."""
+    """The objects of an ``update`` or ``done`` message, refused if any value is not finite."""
+    what = f"{message.type} message"
+    _get(message.fields, "iteration", _is_count, f"an integer in 0..{MAX_ITERATIONS}", what)
     states = []
-    for i in _index_list(message.fields.get("objects"), n_objects, f"{message.type} message"):
+    for i in _index_list(message.fields.get("objects"), n_objects, what):
+        vertices = _array(message, f"{i}.vertices", "float32", (None, 3))
+        if len(vertices) > MAX_RESULT_VERTICES:
+            raise ProtocolError(
+                f"{what}: object {i} has {len(vertices)} vertices, over the limit of "
+                f"{MAX_RESULT_VERTICES}"
+            )
         states.append(
             ObjectUpdate(
                 index=i,
-                vertices=_array(message, f"{i}.vertices", "float32", (None, 3)),
-                albedo=_optional(message, f"{i}.albedo", "float32", (None, None, 4)),
-                normal=_optional(message, f"{i}.normal", "float32", (None, None, 4)),
+                vertices=_finite_array(vertices, f"{i}.vertices"),
+                albedo=_pixels(message, f"{i}.albedo"),
+                normal=_pixels(message, f"{i}.normal"),
             )
         )
     return states
+
+
+def decode_done(message: Message, n_objects: int) -> DoneReport:
+    """The :class:`DoneReport` of a ``done`` message (its objects as :func:`decode_update`)."""
+    what = "done message"
+    f = message.fields
+    iterations = _get(f, "iterations", _is_count, f"an integer in 0..{MAX_ITERATIONS}", what)
+    stopped = _get(f, "stopped", lambda v: isinstance(v, bool), "true or false", what)
+    objects = decode_update(message, n_objects)
+    return DoneReport(f["iteration"], iterations, stopped, objects)
+
+
+# --------------------------------------------------------------------------------------------
+# progress, error, log
+
+
+def decode_progress(message: Message) -> ProgressReport:
+    """The :class:`ProgressReport` of a ``progress`` message; numbers as floats."""
+    what = "progress message"
+    f = message.fields
+    counts = [
+        _get(f, key, _is_count, f"an integer in 0..{MAX_ITERATIONS}", what)
+        for key in ("iteration", "iterations")
+    ]
+    numbers = [
+        _get(f, key, _is_optional_number, "a number or null", what)
+        for key in ("loss", "elapsed_s", "eta_s")
+    ]
+    parts = _get(f, "parts", lambda v: isinstance(v, dict), "an object", what)
+    for name, value in parts.items():
+        if not _is_optional_number(value):
+            raise ProtocolError(f"{what}: part {_short(name)} must be a number or null")
+    loss, elapsed_s, eta_s = (None if v is None else float(v) for v in numbers)
+    return ProgressReport(
+        iteration=counts[0],
+        iterations=counts[1],
+        loss=loss,
+        parts={k: None if v is None else float(v) for k, v in parts.items()},
+        elapsed_s=elapsed_s,
+        eta_s=eta_s,
+    )
+
+
+def decode_error(message: Message) -> ErrorReport:
+    """The :class:`ErrorReport` of an ``error`` message."""
+    what = "error message"
+    f = message.fields
+    return ErrorReport(
+        kind=_get(f, "kind", lambda v: isinstance(v, str) and v != "", "a kind's name", what),
+        message=_get(f, "message", lambda v: isinstance(v, str), "a string", what),
+        traceback=_get(
+            f, "traceback", lambda v: v is None or isinstance(v, str), "a string or null", what
+        ),
+    )
+
+
+def decode_log(message: Message) -> LogRecord:
+    """The :class:`LogRecord` of a ``log`` message."""
+    what = "log message"
+    f = message.fields
+    return LogRecord(
+        level=_get(f, "level", lambda v: isinstance(v, str), "a level's name", what),
+        message=_get(f, "message", lambda v: isinstance(v, str), "a string", what),
+    )

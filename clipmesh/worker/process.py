@@ -131,10 +131,17 @@ class WorkerProcess:
         """The exit code, or None while it runs."""
         return self._child.returncode
 
-    def close(self) -> int:
+    def wait(self, timeout: float) -> int | None:
+        """Wait up to ``timeout`` seconds for the worker to exit; its exit code, or None."""
+        return self._child.wait(timeout)
+
+    def close(self, graceful: bool = True) -> int:
         """End the worker and wait for it: close its stdin (it stops at the end of the iteration
-        it is in), then terminate, then kill. Idempotent; returns the exit code."""
-        code = self._child.stop(exit_grace=_EXIT_GRACE_S, terminate_grace=_TERMINATE_GRACE_S)
+        it is in), then terminate, then kill; ``graceful`` False kills it at once (a worker
+        that is hung, or whose output is no longer wanted: no waiting on Blender's main
+        thread). Idempotent; returns the exit code."""
+        graces = (_EXIT_GRACE_S, _TERMINATE_GRACE_S) if graceful else (0.0, 0.0)
+        code = self._child.stop(exit_grace=graces[0], terminate_grace=graces[1])
         self._frames.join(_FRAMES_JOIN_S)
         self._child.close()
         return code

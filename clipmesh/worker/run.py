@@ -11,10 +11,14 @@ Message flow (types and fields in :mod:`clipmesh.worker.messages`)::
                               <----- progress                  vertices, maps every maps_every
     stop (or stdin closed) -------->
                               <----- done                      full maps, stopped, iterations
+                              <----- heartbeat                 every HEARTBEAT_INTERVAL_S, from
+                                                               the start until done or error
 
 A failed run ends with ``error`` instead of ``done`` (a numerical failure first sends its last
-good state as an ``update``). Exit codes: :data:`EXIT_DONE`, :data:`EXIT_ERROR`,
-:data:`EXIT_INPUT`.
+good state as an ``update``); nothing follows either. Every malformed input, whatever Python
+error its decoding raises, is answered with an ``error`` of kind "input", and NaN or infinity
+never leaves in a state: such a state fails the run ("numerical") instead. Exit codes:
+:data:`EXIT_DONE`, :data:`EXIT_ERROR`, :data:`EXIT_INPUT`.
 
 Frames travel over the process's original stdout only: :func:`take_std_streams` moves it to a
 private descriptor and points fd 1 at stderr, so a stray ``print`` (ours, a library's, or a
@@ -29,6 +33,7 @@ import math
 import os
 import sys
 import threading
+import time
 import traceback
 from collections.abc import Iterator, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, BinaryIO
@@ -65,9 +70,40 @@ EXIT_INPUT = 2  # ``error`` of kind "input": a bad start message or a malformed 
 #: ``extra`` of a log record that goes to stderr only, not to Blender as a ``log`` message.
 _LOCAL = {"stderr_only": True}
 
+#: Frames that end the stream: nothing is sent after one.
+_FINAL = frozenset({"done", "error"})
+#: Frames sent on the side (log records, the heartbeat thread): dropped after a final frame
+#: instead of failing, since the thread sending them cannot know the stream has ended.
+_SIDE = frozenset({"log", "heartbeat"})
+#: Characters of an error message (and of its traceback) that go out: a message echoing a
+#: hostile value must not grow the error frame past the header limit.
+_MAX_MESSAGE = 4000
+_MAX_TRACEBACK = 64000
+
 
 class _Gone(Exception):
     """Writing to Blender failed: it closed its end of the pipe (or died)."""
+
+
+class _NonFinite(Exception):
+    """A state about to be sent holds NaN or infinity; the message names the object."""
+
+
+def _sendable(text: str, limit: int, keep_end: bool = False) -> str:
+    """``text`` clipped to ``limit`` characters (its end kept for a traceback, whose last
+    lines matter most), lone surrogates escaped: such a character (from a hostile object
+    name, say) cannot be encoded as UTF-8 and would make the frame itself fail."""
+    if len(text) > limit:
+        text = "..." + text[-limit:] if keep_end else text[:limit] + "..."
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _input_message(error: Exception, clear: type[Exception]) -> str:
+    """An input error's message: a ``clear`` error's own text (it names the problem), any
+    other's type and text (a reader or decoder error that names nothing by itself)."""
+    if isinstance(error, clear):
+        return str(error)
+    return f"malformed start message: {type(error).__name__}: {error}"
 
 
 # --------------------------------------------------------------------------------------------
@@ -178,17 +214,26 @@ class Worker:
 
     ``run()`` returns the process's exit code. A reader thread watches stdin during the run:
     ``stop``, the end of the stream and a malformed frame all set :attr:`stop`, which the
-    progress callback hands to ``generate``.
+    progress callback hands to ``generate``. With ``heartbeat_s``, a thread of its own sends
+    a ``heartbeat`` every ``heartbeat_s`` seconds from the moment ``start`` is read until
+    ``done`` or ``error`` (:func:`main` passes ``messages.HEARTBEAT_INTERVAL_S``).
     """
 
-    def __init__(self, frames_in: BinaryIO, frames_out: BinaryIO) -> None:
+    def __init__(
+        self, frames_in: BinaryIO, frames_out: BinaryIO, heartbeat_s: float | None = None
+    ) -> None:
         self.reader = MessageReader(frames_in, types=BLENDER_TO_WORKER)
         self.frames_out = frames_out
+        self.heartbeat_s = heartbeat_s
         self.stop = threading.Event()
         self.input_error: str | None = None  # a malformed frame seen by the reader thread
         self.gone = False  # Blender's end of stdout is closed
         self.ended = False  # ``done`` or ``error`` was sent
         self._sending = threading.local()
+        # Held from the check of ``ended`` to the end of the write: a frame from another
+        # thread (heartbeat, log) is either wholly before ``done``/``error`` or not sent.
+        self._send_lock = threading.Lock()
+        self._quiet = threading.Event()  # the run is over: the heartbeat thread ends
         self.request: StartRequest | None = None
         self.optimized: list[int] = []  # indices of the objects with trainable parts
         self.updates = 0
@@ -202,23 +247,30 @@ class Worker:
         fields: Mapping[str, Any] | None = None,
         arrays: Mapping[str, np.ndarray] | None = None,
     ) -> None:
-        """Write one frame; raises ``_Gone`` once Blender's end is closed.
+        """Write one frame; raises ``_Gone`` once Blender's end is closed. Thread-safe.
 
         A log record emitted while a frame is being written (by this thread) is not forwarded:
-        it would re-enter the writer's lock. Nor is one after ``done`` or ``error``: those end
-        the stream.
+        it would re-enter the writer's lock. Nor is a log record or a heartbeat after ``done``
+        or ``error``: those end the stream.
         """
-        if getattr(self._sending, "active", False) or (self.ended and message_type == "log"):
+        if getattr(self._sending, "active", False):
             return
-        if self.gone:
-            raise _Gone
         self._sending.active = True
         try:
-            write_message(self.frames_out, message_type, fields, arrays)
-            self.ended = self.ended or message_type in ("done", "error")
-        except OSError as error:  # EPIPE, or EINVAL on Windows pipes
-            self.gone = True
-            raise _Gone from error
+            with self._send_lock:
+                if self.ended and message_type in _SIDE:
+                    return
+                if self.gone:
+                    raise _Gone
+                try:
+                    write_message(self.frames_out, message_type, fields, arrays)
+                except OSError as error:  # EPIPE, or EINVAL on Windows pipes
+                    self.gone = True
+                    self._quiet.set()
+                    raise _Gone from error
+                if message_type in _FINAL:
+                    self.ended = True
+                    self._quiet.set()
         finally:
             self._sending.active = False
 
@@ -226,28 +278,48 @@ class Worker:
         """Send ``error`` (and log it); the exit code for ``kind``."""
         # The error message itself carries this to Blender; the record is for stderr.
         log.error("%s error: %s%s", kind, message, f"\n{trace}" if trace else "", extra=_LOCAL)
+        message = _sendable(message, _MAX_MESSAGE)
+        trace = None if trace is None else _sendable(trace, _MAX_TRACEBACK, keep_end=True)
         self.send("error", {"kind": kind, "message": message, "traceback": trace})
         return EXIT_INPUT if kind == "input" else EXIT_ERROR
 
     def _states(
-        self, objects: Sequence[ObjectResult], max_side: int | None, maps: bool
+        self, objects: Sequence[ObjectResult], max_side: int | None, maps: bool, iteration: int
     ) -> Iterator[ObjectUpdate]:
-        """The optimized objects' states; maps (downsampled to ``max_side``) if ``maps``."""
+        """The optimized objects' states; maps (downsampled to ``max_side``) if ``maps``.
+
+        Raises ``_NonFinite`` for a state with NaN or infinity, before any of it is sent: the
+        optimizer restores its last good state on a non-finite step, so this is the last line
+        that keeps such values out of a Blender mesh or image.
+        """
         for i in self.optimized:
             obj = objects[i]
+            # float32, as they go out: a float64 vertex past float32's range arrives infinite
+            # (and is refused below, so numpy's overflow warning would only repeat that).
+            with np.errstate(over="ignore"):
+                vertices = np.asarray(obj.vertices, dtype=np.float32)
             albedo = normal = None
             if maps:
                 albedo, normal = obj.albedo, obj.normal_map
                 if max_side is not None:
                     albedo, normal = (area_downsample(m, max_side) for m in (albedo, normal))
                 albedo, normal = messages.pixels_from_map(albedo), messages.pixels_from_map(normal)
-            yield ObjectUpdate(i, obj.vertices, albedo, normal)
+            sent = {"vertices": vertices, "albedo": albedo, "normal map": normal}
+            for what, values in sent.items():
+                if values is not None and not np.isfinite(values).all():
+                    raise _NonFinite(
+                        f"object {obj.name!r}: NaN or infinity in its {what} at iteration "
+                        f"{iteration}: the optimization became numerically unstable"
+                    )
+            yield ObjectUpdate(i, vertices, albedo, normal)
 
     def _send_topology(self, objects: Sequence[ObjectResult]) -> None:
         if not self.topology_sent:
-            meshes = {
-                i: (objects[i].faces, objects[i].uvs, objects[i].uv_faces) for i in self.optimized
-            }
+            meshes = {}
+            for i in self.optimized:
+                # The vertex count travels too: loose vertices are in no face.
+                o = objects[i]
+                meshes[i] = (len(o.vertices), o.faces, o.uvs, o.uv_faces)
             self.send("topology", *messages.encode_topology(meshes))
             self.topology_sent = True
 
@@ -258,18 +330,20 @@ class Worker:
         streaming size (at full size with ``full_size``)."""
         self._send_topology(objects)
         max_side = None if full_size else self.request.streaming.maps_res
-        self.send(
-            "update", *messages.encode_update(iteration, self._states(objects, max_side, maps))
-        )
+        states = self._states(objects, max_side, maps, iteration)
+        self.send("update", *messages.encode_update(iteration, states))
         self.updates += 1
 
     def send_done(self, result: Result) -> None:
-        """``done`` with full-resolution maps."""
+        """``done`` with full-resolution maps (``_NonFinite``, and nothing sent but the
+        topology, if they or the vertices are not finite)."""
         self._send_topology(result.objects)
         fields, arrays = messages.encode_update(
-            result.iterations, self._states(result.objects, None, True)
+            result.iterations, self._states(result.objects, None, True, result.iterations)
         )
         fields.update(stopped=bool(result.stopped), iterations=int(result.iterations))
+        # Before ``done``: nothing follows it on the stream.
+        log.info("done: %d iterations%s", result.iterations, " (stopped)" if result.stopped else "")
         self.send("done", fields, arrays)
 
     def on_progress(self, progress: Progress) -> bool:
@@ -296,7 +370,12 @@ class Worker:
     # Receiving -------------------------------------------------------------------------------
 
     def _listen(self) -> None:
-        """Reader thread: ``stop`` and the end of stdin stop the run, so does a bad frame."""
+        """Reader thread: ``stop`` and the end of stdin stop the run, so does a bad frame.
+
+        Whatever the reader raises ends up here as a stop: a thread that died of an
+        unexpected exception type would leave every later ``stop`` and the end of stdin
+        unheard, and the run going on to its end.
+        """
         try:
             for message in self.reader:
                 if message.type != "stop":
@@ -310,27 +389,58 @@ class Worker:
             self.input_error = str(error)
         except OSError as error:
             log.info("stdin failed (%s): stopping the run", error)
-        self.stop.set()
+        except Exception as error:  # a decoding error of another type: still a bad frame
+            self.input_error = f"malformed message during a run: {type(error).__name__}: {error}"
+        finally:
+            self.stop.set()
+
+    def _beat(self, interval: float) -> None:
+        """Heartbeat thread: a ``heartbeat`` every ``interval`` seconds until the run ends.
+
+        A thread of its own, so that the beat goes on while the main thread is busy for long
+        (loading models, compiling kernels): Blender tells a slow worker from a hung one by it.
+        """
+        deadline = time.monotonic() + interval
+        while not self._quiet.wait(max(0.0, deadline - time.monotonic())):
+            try:
+                self.send("heartbeat")
+            except _Gone:
+                return
+            except Exception:  # a bug here must not take the run down; Blender's watchdog
+                log.exception("the heartbeat failed", extra=_LOCAL)  # will then say so
+                return
+            # A fixed rate; after a stall (the process descheduled) one beat, not a burst.
+            deadline = max(deadline + interval, time.monotonic())
 
     # The run ---------------------------------------------------------------------------------
 
     def run(self) -> int:
         """Read ``start``, run it; the exit code. Raises ``_Gone`` if Blender went away."""
         try:
+            return self._run()
+        finally:
+            self._quiet.set()
+
+    def _run(self) -> int:
+        try:
             message = self.reader.read()
-        except ProtocolError as error:
-            return self.fail("input", str(error))
+        except Exception as error:  # whatever the reader raises, Blender gets an answer
+            return self.fail("input", _input_message(error, ProtocolError))
         if message is None:
             log.info("stdin closed before a start message: nothing to do")
             return EXIT_ERROR
+        if self.heartbeat_s is not None:
+            threading.Thread(
+                target=self._beat, args=(self.heartbeat_s,), name="clipmesh-heartbeat", daemon=True
+            ).start()
         if message.type != "start":
             return self.fail("input", f"the first message must be 'start', not {message.type!r}")
         try:
             self.request = messages.decode_start(message)
             scene = Scene(self.request.objects, self.request.prompt)
             config = config_from_request(self.request)
-        except ValueError as error:  # ProtocolError and MeshError are ValueErrors
-            return self.fail("input", str(error))
+        except Exception as error:  # ProtocolError and MeshError are ValueErrors, clear ones
+            return self.fail("input", _input_message(error, ValueError))
         self.optimized = [i for i, obj in enumerate(scene.objects) if not obj.frozen]
         log.info(
             "generating %r: %d iterations, %d of %d objects optimized",
@@ -365,7 +475,9 @@ class Worker:
             return self.fail("input", f"cannot load the CLIP model: {error}")
         except Exception as error:
             if not is_out_of_memory(error):
-                raise
+                return self.fail(
+                    "internal", f"{type(error).__name__}: {error}", traceback.format_exc()
+                )
             return self.fail("memory", out_of_memory_message(pick_device(config.device)))
         try:
             result = generate(scene, config, on_progress=self.on_progress, guidance=guidance)
@@ -378,17 +490,25 @@ class Worker:
         except ModuleNotFoundError as error:  # xatlas and scipy load on first use
             return self.fail("setup", _missing_module(error))
         except (NumericalError, OutOfMemory) as error:
-            # No ``done`` follows: this last good state is what Blender keeps, maps in full.
-            self.send_update(error.result.iterations, error.result.objects, True, full_size=True)
             kind = "memory" if isinstance(error, OutOfMemory) else "numerical"
+            try:
+                # No ``done`` follows: this last good state is what Blender keeps, maps in full.
+                self.send_update(
+                    error.result.iterations, error.result.objects, True, full_size=True
+                )
+            except _NonFinite as bad:  # Blender keeps the last update it had instead
+                return self.fail(kind, f"{error}; the last good state was not sent: {bad}")
             return self.fail(kind, str(error))
+        except _NonFinite as error:  # from an update, in the progress callback
+            return self.fail("numerical", str(error))
         except Exception as error:  # every failure must reach Blender
             return self.fail("internal", f"{type(error).__name__}: {error}", traceback.format_exc())
         if self.input_error is not None:
             return self.fail("input", self.input_error)
-        # Before ``done``: nothing follows it on the stream.
-        log.info("done: %d iterations%s", result.iterations, " (stopped)" if result.stopped else "")
-        self.send_done(result)
+        try:
+            self.send_done(result)
+        except _NonFinite as error:
+            return self.fail("numerical", str(error))
         return EXIT_DONE
 
 
@@ -406,7 +526,7 @@ def main() -> int:
     logging.basicConfig(
         level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr
     )
-    worker = Worker(frames_in, frames_out)
+    worker = Worker(frames_in, frames_out, heartbeat_s=messages.HEARTBEAT_INTERVAL_S)
     engine_log = logging.getLogger("clipmesh")
     engine_log.setLevel(logging.INFO)
     forward = _ForwardHandler(worker)

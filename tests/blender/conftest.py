@@ -7,6 +7,7 @@ main environment's interpreter, named by ``CLIPMESH_TEST_WORKER_PYTHON`` when th
 under another one.
 """
 
+import importlib
 import os
 import subprocess
 import sys
@@ -57,6 +58,19 @@ def extension(bpy, request):
     if register:
         module.unregister()
     unload_extension(name)
+
+
+@pytest.fixture(scope="module")
+def session_module(extension):
+    """The extension's ``clipmesh_addon.session`` (the run as Blender drives it)."""
+    return importlib.import_module(extension.__name__ + ".clipmesh_addon.session")
+
+
+@pytest.fixture
+def worker(extension, worker_python):
+    """Worker settings for a real run: the engine's interpreter, offline."""
+    env = importlib.import_module(extension.__name__ + ".clipmesh_addon.worker_env")
+    return env.WorkerSettings(python=worker_python, cache_dir="", offline=True, site_packages="")
 
 
 @pytest.fixture

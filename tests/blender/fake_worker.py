@@ -1,11 +1,15 @@
 """A misbehaving worker for the session's fault tests: standard library only.
 
 Run as ``python fake_worker.py CASE``; it reads nothing and writes, on stdout, the frames of
-CASE (see ``CASES``), then exits. Frames are built by hand here, not with clipmesh.protocol, so
-that the malformed ones really are malformed.
+CASE (see ``CASES``), then exits; or it acts out one of ``ACTIONS`` (a worker that crashes,
+one whose stdout a library scribbles on, one that runs until Blender closes its stdin). Frames
+are built by hand here, not with clipmesh.protocol, so that the malformed ones really are
+malformed.
 """
 
 import json
+import os
+import signal
 import struct
 import sys
 import time
@@ -20,7 +24,12 @@ def array_entry(name: str, dtype: str, shape: list[int], nbytes: int) -> dict:
     return {"name": name, "dtype": dtype, "shape": shape, "nbytes": nbytes}
 
 
-PROGRESS = frame({"type": "progress", "iteration": 1, "iterations": 9, "loss": 0.5, "arrays": []})
+PROGRESS = frame(
+    {
+        "type": "progress", "iteration": 1, "iterations": 9, "loss": 0.5, "parts": {},
+        "elapsed_s": 1.0, "eta_s": 8.0, "arrays": [],
+    }
+)  # fmt: skip
 CASES = {
     # A header that claims 12 bytes of array data, then the stream ends after 4.
     "truncated": PROGRESS
@@ -49,8 +58,51 @@ CASES = {
     "bad_json": PROGRESS + struct.pack("<I", 9) + b"{not json",
 }
 
+#: The log lines (stderr) of the ``ACTIONS`` that end badly: what a user is shown of them.
+LOG_LINES = (
+    "INFO clipmesh.worker.run: generating 'a red cube': 400 iterations, 1 of 1 objects optimized",
+    "INFO fake_worker: the last line before the end",
+)
+
+
+def _log() -> None:
+    sys.stderr.write("".join(f"{line}\n" for line in LOG_LINES))
+    sys.stderr.flush()
+
+
+def _out(data: bytes) -> None:
+    sys.stdout.buffer.write(data)
+    sys.stdout.buffer.flush()
+
+
+def killed() -> None:
+    """A worker that dies mid-run (the system's out-of-memory killer, a crash in a driver)."""
+    _log()
+    _out(PROGRESS)
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def stray_output() -> None:
+    """A library that writes to the frame stream: its text is read as a frame header."""
+    _log()
+    _out(PROGRESS + b"Segmentation fault (core dumped)\n")
+    time.sleep(0.5)
+
+
+def waits() -> None:
+    """A run in progress: one report, then nothing until Blender closes stdin (Stop, close)."""
+    _out(PROGRESS)
+    sys.stdin.buffer.read()
+
+
+ACTIONS = {"killed": killed, "stray_output": stray_output, "waits": waits}
+
 
 if __name__ == "__main__":
-    sys.stdout.buffer.write(CASES[sys.argv[-1]])
+    case = sys.argv[-1]
+    if case in ACTIONS:
+        ACTIONS[case]()
+        raise SystemExit(0)
+    sys.stdout.buffer.write(CASES[case])
     sys.stdout.buffer.flush()
     time.sleep(0.5)

@@ -25,17 +25,6 @@ HERE = Path(__file__).resolve().parent
 pytestmark = pytest.mark.blender
 
 
-@pytest.fixture(scope="module")
-def session_module(extension):
-    return importlib.import_module(EXT_NAME + ".clipmesh_addon.session")
-
-
-@pytest.fixture
-def worker(extension, worker_python):
-    env = importlib.import_module(EXT_NAME + ".clipmesh_addon.worker_env")
-    return env.WorkerSettings(python=worker_python, cache_dir="", offline=True, site_packages="")
-
-
 @pytest.fixture
 def scene(bpy, extension, tiny_model):
     """A fresh scene with the run's settings at test size."""
