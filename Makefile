@@ -53,7 +53,7 @@ $(STAMP42): pyproject.toml
 
 # pytest finds the repository's pyproject.toml (markers, --strict-markers) from tests/blender.
 test-blender42: $(STAMP42) $(STAMP)
-	CLIPMESH_TEST_WORKER_PYTHON=$(abspath $(PY)) $(PY42) -m pytest tests/blender
+	CLIPMESH_TEST_WORKER_PYTHON=$(abspath $(PY)) $(PY42) -m pytest tests/blender -m "not processes"
 
 # Order-only: an existing .venv is enough (no reinstall, so no network, when pyproject.toml is
 # newer than the stamp).

@@ -126,6 +126,7 @@ class Session:
     status: Status = field(default_factory=Status)
     stop_requested: bool = False
     hang_timeout_s: float = DEFAULT_HANG_TIMEOUT_S
+    stop_grace_s: float = STOP_GRACE_S
     # time.monotonic() of the last frame from the worker (its heartbeat comes every few s).
     heard_at: float = field(default_factory=time.monotonic)
     # When a Stop that the worker has not answered ends the run regardless.
@@ -170,10 +171,10 @@ class Session:
 
     def stop(self) -> None:
         """Ask the worker to end after the iteration it is in; it then sends the result. A
-        worker that has not done so within ``STOP_GRACE_S`` is ended, and the run with it."""
+        worker that has not done so within ``stop_grace_s`` is ended, and the run with it."""
         if self.status.active and not self.stop_requested:
             self.stop_requested = True
-            self.stop_deadline = time.monotonic() + STOP_GRACE_S
+            self.stop_deadline = time.monotonic() + self.stop_grace_s
             self.status.message = "Stopping after the current iteration..."
             if not self.worker.send("stop"):
                 self._exited()
@@ -230,8 +231,8 @@ class Session:
             self.worker.close(graceful=False)
             self._end(
                 "stopped",
-                f"Stopped: the worker did not finish its iteration within {STOP_GRACE_S:.0f} s "
-                "and was ended; the result so far stays",
+                f"Stopped: the worker did not finish its iteration within "
+                f"{self.stop_grace_s:.0f} s and was ended; the result so far stays",
             )
         elif now - self.heard_at > self.hang_timeout_s:
             self._fail(

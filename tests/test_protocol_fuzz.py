@@ -26,7 +26,6 @@ from __future__ import annotations
 import copy
 import io
 import json
-import os
 import re
 import struct
 import subprocess
@@ -38,11 +37,11 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from test_worker import ENV, ROOT
 
 from clipmesh.protocol import (
     BLENDER_TO_WORKER,
@@ -69,9 +68,6 @@ from clipmesh.worker.messages import (
     encode_topology,
     encode_update,
 )
-
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 SEED = 15
 #: Random mutations per run, on top of the systematic ones (every field x every JSON type,

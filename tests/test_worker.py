@@ -80,13 +80,15 @@ def request(model: str, objects=None, **config) -> StartRequest:
 
 
 class Child:
-    """The worker on pipes; a thread queues its messages (None at the end of its stdout)."""
+    """The worker on pipes (``python -m clipmesh.worker``, or ``python -c code``); a thread
+    queues (arrival time, message), then None at the end of its stdout."""
 
-    def __init__(self, tmp_path: Path, threaded: bool = True) -> None:
+    def __init__(self, tmp_path: Path, threaded: bool = True, code: str | None = None) -> None:
         self.log_path = tmp_path / f"worker-{time.monotonic_ns()}.log"
+        argv = ["-m", "clipmesh.worker"] if code is None else ["-c", code]
         with open(self.log_path, "wb") as log:  # a file: a full stderr pipe would block it
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "clipmesh.worker"],
+                [sys.executable, *argv],
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,
                 stderr=log,
@@ -100,7 +102,7 @@ class Child:
     def _read(self) -> None:
         try:
             for message in iter_messages(self.proc.stdout, types=WORKER_TO_BLENDER):
-                self.queue.put(message)
+                self.queue.put((time.monotonic(), message))
             self.queue.put(None)
         except Exception as error:  # handed to the test
             self.queue.put(error)
@@ -108,14 +110,23 @@ class Child:
     def send(self, message_type: str, fields=None, arrays=None) -> None:
         write_message(self.proc.stdin, message_type, fields, arrays)
 
+    def write(self, data: bytes) -> None:
+        """Raw bytes onto the worker's stdin (a frame that ``send`` could not make)."""
+        self.proc.stdin.write(data)
+        self.proc.stdin.flush()
+
     def start(self, req: StartRequest) -> None:
         self.send("start", *encode_start(req))
 
-    def next(self, timeout: float = 60) -> Message | None:
+    def next_timed(self, timeout: float = 60) -> tuple[float, Message] | None:
         item = self.queue.get(timeout=timeout)
         if isinstance(item, Exception):
             raise item
         return item
+
+    def next(self, timeout: float = 60) -> Message | None:
+        item = self.next_timed(timeout)
+        return None if item is None else item[1]
 
     def until(self, message_type: str) -> list[Message]:
         """Messages up to and including the first of ``message_type``."""
@@ -126,11 +137,15 @@ class Child:
                 return seen
         raise AssertionError(f"the worker ended before a {message_type!r}: {self.stderr}")
 
-    def rest(self) -> list[Message]:
+    def rest_timed(self) -> list[tuple[float, Message]]:
+        """(arrival time, message) of everything up to the end of its stdout."""
         seen = []
-        while (message := self.next()) is not None:
-            seen.append(message)
+        while (item := self.next_timed()) is not None:
+            seen.append(item)
         return seen
+
+    def rest(self) -> list[Message]:
+        return [message for _, message in self.rest_timed()]
 
     def wait(self, timeout: float = 30) -> int:
         try:

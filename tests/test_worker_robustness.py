@@ -8,18 +8,14 @@ state it sends holds NaN or infinity.
 
 from __future__ import annotations
 
-import queue
 import struct
-import subprocess
-import sys
 import threading
 import time
 from io import BytesIO
-from pathlib import Path
 
 import numpy as np
 import pytest
-from test_worker import ENV, ROOT, frames, request, start_message
+from test_worker import Child, frames, request, start_message
 from tiny_clip import write_tiny_model_dir
 
 from clipmesh.geometry import uv_sphere
@@ -28,9 +24,6 @@ from clipmesh.protocol import WORKER_TO_BLENDER, Message, encode, iter_messages
 from clipmesh.worker import messages as worker_messages
 from clipmesh.worker.messages import decode_update, encode_start
 from clipmesh.worker.run import EXIT_ERROR, EXIT_INPUT, Worker
-
-#: Seconds to wait for any one message before calling the worker hung.
-HANG_S = 60
 
 
 @pytest.fixture(scope="module")
@@ -60,69 +53,6 @@ def run_bytes(data: bytes, worker: Worker | None = None) -> tuple[int, list[Mess
     worker = worker or Worker(BytesIO(data), frames_out)
     code = worker.run()
     return code, list(iter_messages(BytesIO(worker.frames_out.getvalue()), types=WORKER_TO_BLENDER))
-
-
-class Child:
-    """A worker process on pipes (``python -m clipmesh.worker``, or ``python -c code``); a
-    thread queues (arrival time, message), then None at the end of its stdout."""
-
-    def __init__(self, tmp_path: Path, code: str | None = None) -> None:
-        self.log_path = tmp_path / f"worker-{time.monotonic_ns()}.log"
-        argv = ["-m", "clipmesh.worker"] if code is None else ["-c", code]
-        with open(self.log_path, "wb") as log:  # a file: a full stderr pipe would block it
-            self.proc = subprocess.Popen(
-                [sys.executable, *argv],
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,
-                stderr=log,
-                cwd=ROOT,
-                env=ENV,
-            )
-        self.queue: queue.Queue = queue.Queue()
-        threading.Thread(target=self._read, daemon=True).start()
-
-    def _read(self) -> None:
-        try:
-            for message in iter_messages(self.proc.stdout, types=WORKER_TO_BLENDER):
-                self.queue.put((time.monotonic(), message))
-            self.queue.put(None)
-        except Exception as error:  # a frame that does not parse: handed to the test
-            self.queue.put(error)
-
-    def write(self, data: bytes) -> None:
-        self.proc.stdin.write(data)
-        self.proc.stdin.flush()
-
-    def next(self) -> tuple[float, Message] | None:
-        item = self.queue.get(timeout=HANG_S)
-        if isinstance(item, Exception):
-            raise item
-        return item
-
-    def until(self, message_type: str) -> list[tuple[float, Message]]:
-        """(time, message) up to and including the first of ``message_type``."""
-        seen = []
-        while (item := self.next()) is not None:
-            seen.append(item)
-            if item[1].type == message_type:
-                return seen
-        raise AssertionError(f"the worker ended before a {message_type!r}: {self.stderr}")
-
-    def rest(self) -> list[tuple[float, Message]]:
-        seen = []
-        while (item := self.next()) is not None:
-            seen.append(item)
-        return seen
-
-    def wait(self) -> int:
-        try:
-            return self.proc.wait(HANG_S)
-        finally:
-            self.proc.kill()
-
-    @property
-    def stderr(self) -> str:
-        return self.log_path.read_text(errors="replace")
 
 
 # --------------------------------------------------------------------------------------------
@@ -212,7 +142,7 @@ def test_the_worker_process_answers_a_malformed_start_without_a_traceback(tmp_pa
     child = Child(tmp_path)
     child.write(data)
     child.proc.stdin.close()
-    received = [m for _, m in child.rest()]
+    received = child.rest()
     assert child.wait() == EXIT_INPUT, child.stderr
     assert [m.type for m in frames(received)] == ["error"]
     assert received[-1].fields["kind"] == "input"
@@ -246,7 +176,7 @@ def test_a_frame_that_breaks_the_decoder_during_a_run_ends_the_run(tiny_model, t
     child.write(encode("start", *encode_start(request(tiny_model, iterations=400))))
     child.until("progress")
     child.write(huge_integer_frame("stop"))
-    after = frames([m for _, m in child.rest()])
+    after = frames(child.rest())
     assert child.wait() == EXIT_INPUT, child.stderr
     assert after[-1].type == "error" and after[-1].fields["kind"] == "input"
     # 200 reports if it ran to its end; the one in flight, at most one more, otherwise.
@@ -306,9 +236,9 @@ sys.exit(main())
 
 
 def test_heartbeats_come_from_start_to_done_and_never_after(tiny_model, tmp_path):
-    child = Child(tmp_path, SLOW_LOADING_WORKER)
+    child = Child(tmp_path, code=SLOW_LOADING_WORKER)
     child.write(encode("start", *encode_start(request(tiny_model))))
-    received = child.rest()  # every frame parsed: heartbeats never split another frame
+    received = child.rest_timed()  # every frame parsed: heartbeats never split another frame
     assert child.wait() == 0, child.stderr
     types = [m.type for _, m in received]
     assert types[-1] == "done", types  # nothing after done, no heartbeat either

@@ -111,7 +111,7 @@ def test_draw_shows_settings_buttons_and_the_last_results(bpy, prefs, prefs_modu
     prefs.install_log = "Collecting torch==2.14.1\nDownloading torch (900 MB)"
     calls = _draw(bpy, prefs, prefs_module)
     props = [c[1] for c in calls if c[0] == "prop"]
-    assert props == ["worker_python", "cache_dir", "offline"]
+    assert props == ["worker_python", "cache_dir", "offline", "hang_timeout"]
     operators = [c[1] for c in calls if c[0] == "operator"]
     assert operators == ["clipmesh.check_worker", "clipmesh.install_dependencies"]
     for idname in operators:  # the buttons name registered operators
@@ -176,10 +176,13 @@ def test_worker_settings_from_preferences(bpy, prefs, env_module, user_dir, tmp_
 @pytest.mark.blender
 def test_worker_settings_of_any_object_with_the_fields(env_module, user_dir):
     # A function of its argument: no add-on state, so a script or a test may pass its own.
-    given = types.SimpleNamespace(worker_python=" ~/py/bin/python3 ", cache_dir="~/hf", offline=1)
+    given = types.SimpleNamespace(
+        worker_python=" ~/py/bin/python3 ", cache_dir="~/hf", offline=1, hang_timeout=90
+    )
     settings = env_module.worker_settings(given)
     assert settings.python == os.path.expanduser("~/py/bin/python3")
     assert settings.cache_dir == os.path.expanduser("~/hf") and settings.offline is True
+    assert settings.hang_timeout_s == 90.0
     assert Path(settings.site_packages) == env_module.site_packages_dir(settings.python)
 
 

@@ -212,13 +212,15 @@ def test_stop_ends_a_run_whose_worker_hangs_within_the_stop_grace(
 ):
     worker.hang_timeout_s = 600  # only the Stop may end it
     session, sphere, original, _ = _start_long_run(bpy, session_module, worker)
+    session.stop_grace_s = 2.0  # STOP_GRACE_S (10 s) in use; the same code either way
     _wait_for_iteration(session, 1)
     pid = session.worker.pid
     os.kill(pid, signal.SIGSTOP)
     session.stop()
-    taken = _pump_until_ended(session, session_module.STOP_GRACE_S + SLACK_S)
+    taken = _pump_until_ended(session, session.stop_grace_s + SLACK_S)
     assert session.status.state == "stopped", session.status.message
-    assert taken <= session_module.STOP_GRACE_S + SLACK_S
+    assert "did not finish its iteration within 2 s" in session.status.message
+    assert taken <= session.stop_grace_s + SLACK_S
     assert wait_dead(pid)
     assert sphere.data is not original  # the partial result stays
 
@@ -231,6 +233,7 @@ def _random_moments(count: int, seed: int) -> list[tuple[int, float, int]]:
 
 
 @pytest.mark.slow
+@pytest.mark.processes
 @pytest.mark.parametrize(("kind", "delay", "iteration"), _random_moments(6, seed=15))
 def test_a_killed_or_stopped_worker_ends_the_panel_run_and_keeps_the_scene(
     bpy, scene, session_module, worker, kind, delay, iteration
@@ -267,6 +270,7 @@ def _children(pid: int) -> list[int]:
 
 
 @pytest.mark.slow
+@pytest.mark.processes
 @pytest.mark.parametrize(("kind", "delay", "iteration"), _random_moments(4, seed=16))
 def test_a_killed_or_stopped_worker_ends_the_headless_run_and_saves_the_result(
     bpy, extension, tiny_model, worker_python, tmp_path, kind, delay, iteration
