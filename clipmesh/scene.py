@@ -13,6 +13,7 @@ import numpy as np
 from .geometry import MeshError, icosphere, uv_sphere, validate_mesh
 
 __all__ = [
+    "MAX_LEVEL",
     "TRAINABLE",
     "Scene",
     "SceneObject",
@@ -31,6 +32,10 @@ INITIAL_ALPHA = 0.85
 
 #: Condition number above which an object's transform counts as singular (a zero scale).
 MAX_CONDITION = 1e10
+
+#: Largest limit-surface level of one object. Blender's own property stops at 3; each level
+#: quadruples the rendered triangles, so a larger one would only exhaust the worker.
+MAX_LEVEL = 6
 
 #: Side of the map that paints an object with one colour (:func:`plain_color`).
 PLAIN_SIZE = 4
@@ -108,9 +113,11 @@ class SceneObject:
         if self.level is not None and (
             not isinstance(self.level, int | np.integer)
             or isinstance(self.level, bool)
-            or self.level < 0
+            or not 0 <= self.level <= MAX_LEVEL
         ):
-            raise ValueError(f"its level must be an integer >= 0 or None, got {self.level!r}")
+            raise ValueError(
+                f"its level must be an integer in 0..{MAX_LEVEL} or None, got {self.level!r}"
+            )
         if self.prompt is not None and not isinstance(self.prompt, str):
             raise ValueError("its prompt must be a string or None")
 

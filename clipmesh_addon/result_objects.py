@@ -113,7 +113,7 @@ def attach_result_mesh(
     faces: np.ndarray,
     uvs: np.ndarray,
     uv_faces: np.ndarray,
-    vertices: np.ndarray | None = None,
+    vertices: np.ndarray,
 ) -> bpy.types.Mesh:
     """Give ``obj`` a new mesh datablock (named after it) with the rendered mesh's topology.
 
@@ -130,8 +130,8 @@ def attach_result_mesh(
         faces: [F,3] integer vertex indices.
         uvs: [T,2] UV points.
         uv_faces: [F,3] integer indices into ``uvs`` per corner.
-        vertices: [N,3] object-local positions (Blender units), or None for N = max index + 1
-            zeros (the first ``update`` sets them).
+        vertices: [N,3] object-local positions (Blender units): N is the mesh's vertex count,
+            loose vertices included (a run passes zeros; its first ``update`` sets them).
 
     Returns:
         The new mesh (now ``obj.data``).
@@ -166,7 +166,7 @@ def attach_result_mesh(
 
 def _checked_topology(faces, uvs, uv_faces, vertices):
     """(faces, uvs float32, uv_faces, positions [N,3] float32) checked for a Blender mesh;
-    zero positions for N = max index + 1 when ``vertices`` is None. ValueError otherwise."""
+    ValueError otherwise."""
     faces = _index_array("faces", faces, 3)
     uv_faces = _index_array("uv_faces", uv_faces, 3)
     uvs = _float_rows("uvs", uvs, 2)
@@ -174,10 +174,7 @@ def _checked_topology(faces, uvs, uv_faces, vertices):
         raise ValueError("faces: the result mesh has no faces")
     if uv_faces.shape != faces.shape:
         raise ValueError(f"uv_faces: shape {uv_faces.shape} differs from faces {faces.shape}")
-    if vertices is None:
-        positions = np.zeros((int(faces.max()) + 1, 3), dtype=np.float32)
-    else:
-        positions = _float_rows("vertices", vertices, 3)
+    positions = _float_rows("vertices", vertices, 3)
     n_verts = len(positions)
     if faces.min() < 0 or faces.max() >= n_verts:
         raise ValueError(f"faces: vertex indices outside 0..{n_verts - 1}")

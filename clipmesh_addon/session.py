@@ -46,8 +46,8 @@ log = logging.getLogger(__name__)
 STOP_GRACE_S = 10.0
 #: Seconds to wait for the exit code of a worker whose output ended.
 _EXIT_WAIT_S = 1.0
-#: Failures the worker reported itself: their message says it all, no log lines needed.
-_NO_LOG_KINDS = frozenset(f"worker:{k}" for k in ("input", "setup", "offline", "memory"))
+#: Error kinds the worker reports whose message says it all: no log lines added.
+_SELF_EXPLAINED = frozenset({"input", "setup", "offline", "memory"})
 
 
 def exit_status(code: int | None) -> str:
@@ -238,7 +238,6 @@ class Session:
             self._fail(
                 f"the worker stopped responding (nothing for {now - self.heard_at:.0f} s) and "
                 "was ended; the result so far stays",
-                kind="hung",
             )
 
     def run_blocking(self, on_status: Callable[[Status], None] | None = None) -> Status:
@@ -284,7 +283,7 @@ class Session:
                 self._end(word.lower(), f"{word} after {done.iterations} iterations")
         elif item.type == "error":
             error = messages.decode_error(item)
-            self._fail(error.message, kind=f"worker:{error.kind}")
+            self._fail(error.message, reported=error.kind)
         elif item.type == "log":
             log.info("worker: %s", messages.decode_log(item).message)
 
@@ -369,15 +368,18 @@ class Session:
         code = self.worker.wait(_EXIT_WAIT_S)
         self._fail(f"the worker exited unexpectedly ({exit_status(code)})")
 
-    def _fail(self, reason: str, kind: str = "internal") -> None:
-        """End the run as failed (once: a later failure does not replace the first). A worker
-        that reported the error itself is exiting already; any other is ended at once."""
+    def _fail(self, reason: str, reported: str | None = None) -> None:
+        """End the run as failed (once: a later failure does not replace the first).
+
+        ``reported``: the error kind when the worker reported the failure itself; it is
+        exiting then, while a worker whose failure Blender found is ended at once.
+        """
         if not self.status.active:
             return
-        self.worker.close(graceful=kind.startswith("worker:"))
+        self.worker.close(graceful=reported is not None)
         tail = self.worker.log_tail(8)
         text = f"Generation failed: {reason}"
-        if tail and kind not in _NO_LOG_KINDS:
+        if tail and reported not in _SELF_EXPLAINED:
             text += "\nLast worker log lines:\n" + "\n".join(tail)
         self._end("failed", text)
 

@@ -16,7 +16,6 @@ from clipmesh.protocol import Message, ProtocolError, encode, read_message
 from clipmesh.scene import SceneObject
 from clipmesh.worker.messages import (
     MAX_ITERATIONS,
-    MAX_LEVEL,
     MAX_MAP_SIDE,
     MAX_RESULT_VERTICES,
     DoneReport,
@@ -95,8 +94,7 @@ def test_the_issue_repro_frame_is_a_protocol_error():
         (("trainable",), ["vertices", 5], "'trainable' must be a list of strings"),
         (("name",), None, "'name' must be a string"),
         (("prompt",), 5, "'prompt' must be a string or null"),
-        (("level",), True, f"'level' must be an integer up to {MAX_LEVEL} or null"),
-        (("level",), 2**40, f"'level' must be an integer up to {MAX_LEVEL} or null"),
+        (("level",), True, "'level' must be an integer or null"),
         (("level",), 1.0, "'level' must be an integer"),
     ],
 )

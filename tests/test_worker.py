@@ -370,6 +370,7 @@ GROUND_FACES = len(plane_object().faces)
         ({"objects.0.transform": np.diag([1.0, 1.0, 0, 1]).tolist()}, ["'Sphere.001'", "singular"]),
         ({"objects.0.trainable": ["vertices", "colour"]}, ["'Sphere.001'", "unknown trainable"]),
         ({"objects.1.level": -1}, ["'Ground'", "level"]),
+        ({"objects.1.level": 2**40}, ["'Ground'", "level must be an integer in 0..6"]),
         ({"1.uv_faces": np.full((GROUND_FACES, 3), 7, np.int32)}, ["'Ground'", "UV indices"]),
         ({"config.iterationz": 3}, ["unknown config keys", "iterationz"]),
         ({"config.batch": 0}, ["batch must be at least 1"]),
@@ -378,7 +379,7 @@ GROUND_FACES = len(plane_object().faces)
         ({"objects.0.trainable": []}, ["every object is frozen"]),
     ],
     ids=[
-        "non-manifold", "zero-scale", "unknown-part", "negative-level", "uv-range",
+        "non-manifold", "zero-scale", "unknown-part", "negative-level", "huge-level", "uv-range",
         "config-key", "config-value", "streaming", "duplicate-names", "all-frozen",
     ],
 )  # fmt: skip

@@ -63,7 +63,6 @@ from ..scene import SceneObject
 __all__ = [
     "HEARTBEAT_INTERVAL_S",
     "MAX_ITERATIONS",
-    "MAX_LEVEL",
     "MAX_MAP_SIDE",
     "MAX_RESULT_VERTICES",
     "DoneReport",
@@ -100,10 +99,6 @@ MAX_MAP_SIDE = 1 << 14
 
 #: Largest iteration count in a message: Blender's int properties are 32-bit.
 MAX_ITERATIONS = 2**31 - 1
-
-#: Largest limit-surface level of one object on the wire. Blender's own property stops at 3;
-#: each level quadruples the rendered triangles, so a hostile level would exhaust the worker.
-MAX_LEVEL = 6
 
 # Elements checked for finiteness per step: np.isfinite on a whole 1 GiB map would allocate a
 # 256 MiB boolean array first.
@@ -253,8 +248,8 @@ def _is_matrix4(value: Any) -> bool:
 
 
 def _is_level(value: Any) -> bool:
-    # A negative level passes here so that SceneObject refuses it naming the object.
-    return value is None or (_is_int(value) and value <= MAX_LEVEL)
+    # Only the JSON type: SceneObject checks the range, naming the object.
+    return value is None or _is_int(value)
 
 
 def _get(
@@ -372,7 +367,7 @@ def _object_fields(i: int, fields: Any) -> dict[str, Any]:
         "prompt": _get(
             fields, "prompt", lambda v: v is None or isinstance(v, str), "a string or null", what
         ),
-        "level": _get(fields, "level", _is_level, f"an integer up to {MAX_LEVEL} or null", what),
+        "level": _get(fields, "level", _is_level, "an integer or null", what),
     }
 
 
@@ -404,7 +399,7 @@ def decode_start(message: Message) -> StartRequest:
 
     Raises:
         ProtocolError: for a malformed message (a field missing or of the wrong JSON type, an
-            array missing or of the wrong dtype or shape, a level over :data:`MAX_LEVEL`).
+            array missing or of the wrong dtype or shape).
         ValueError: (``MeshError`` among them) for an object its own checks refuse; the
             message starts with ``object '<name>': ``.
     """

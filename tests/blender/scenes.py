@@ -33,6 +33,18 @@ def color_material(bpy, name: str, rgba: tuple[float, float, float, float]):
     return material
 
 
+def textured_floor(bpy, size: float, z: float):
+    """A frozen plane "Floor" of side ``size`` at height ``z``, an 8x8 random image (seed 1) for
+    its Base Color."""
+    bpy.ops.mesh.primitive_plane_add(size=size, location=(0.0, 0.0, z))
+    plane = bpy.context.view_layer.objects.active
+    plane.name = "Floor"
+    pixels = np.random.default_rng(1).random((8, 8, 4))
+    plane.data.materials.append(image_material(bpy, "floor", pixels))
+    plane.clipmesh.role = "FROZEN"
+    return plane
+
+
 def small_run_scene(bpy, tiny_model: str, prompt: str, **settings):
     """A fresh empty scene whose run settings are at test size (6 iterations of 2 views at 32
     pixels, 16-pixel maps, on the CPU, guided by ``tiny_model``), then ``settings``."""

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scenes import color_material, image_material, small_run_scene
+from scenes import color_material, small_run_scene, textured_floor
 
 EXT_NAME = "clipmesh_extension_pinned_test"
 REGISTER = True
@@ -79,12 +79,7 @@ def _build_scene(bpy, tiny_model):
     cube.scale = (0.5, 2.0, 1.0)
     cube.clipmesh.train_shape = cube.clipmesh.train_normal = False
 
-    bpy.ops.mesh.primitive_plane_add(size=5.0, location=(0.0, 0.0, -1.25))
-    plane = bpy.context.view_layer.objects.active
-    plane.name = "Floor"
-    pixels = np.random.default_rng(1).random((8, 8, 4))
-    plane.data.materials.append(image_material(bpy, "floor", pixels))
-    plane.clipmesh.role = "FROZEN"
+    plane = textured_floor(bpy, size=5.0, z=-1.25)
 
     bpy.ops.mesh.primitive_cone_add(vertices=12, location=(1.75, -1.0, -0.5))
     cone = bpy.context.view_layer.objects.active

@@ -119,12 +119,14 @@ def test_attach_builds_the_topology_and_saves_the_original(bpy, ro, scene):
 
 
 @pytest.mark.blender
-def test_attach_without_vertices_gives_zeros(bpy, ro, scene):
+def test_attach_keeps_loose_vertices_past_the_last_face(bpy, ro, scene):
+    """The mesh has the vertices it is given, not max(face index) + 1 (issue 15, finding 1)."""
     obj = _user_object(bpy)
-    _, faces, uvs, uv_faces = _topology()
-    mesh = ro.attach_result_mesh(obj, faces, uvs, uv_faces)
-    assert len(mesh.vertices) == faces.max() + 1
-    assert all(tuple(v.co) == (0.0, 0.0, 0.0) for v in mesh.vertices)
+    vertices, faces, uvs, uv_faces = _topology()
+    loose = np.vstack([vertices, [[5.0, 0.0, 0.0], [0.0, 5.0, 0.0]]]).astype(np.float32)
+    mesh = ro.attach_result_mesh(obj, faces, uvs, uv_faces, loose)
+    assert len(mesh.vertices) == len(loose) == faces.max() + 3
+    assert np.array_equal(np.array([tuple(v.co) for v in mesh.vertices], np.float32), loose)
 
 
 @pytest.mark.blender
@@ -254,7 +256,7 @@ def test_modifiers_are_not_applied_twice_and_come_back_on_restore(bpy, ro, scene
 def test_result_material_wiring(bpy, ro, scene):
     obj = _user_object(bpy)
     _, faces, uvs, uv_faces = _topology()
-    mesh = ro.attach_result_mesh(obj, faces, uvs, uv_faces)
+    mesh = ro.attach_result_mesh(obj, faces, uvs, uv_faces, np.zeros((faces.max() + 1, 3)))
     material, albedo, normal = ro.create_result_material("Result", (16, 8), 32)
     ro.assign_result_material(obj, material)
 
@@ -292,7 +294,7 @@ def test_result_material_wiring(bpy, ro, scene):
 def test_set_vertices_round_trip_and_wrong_sizes(bpy, ro, scene):
     obj = _user_object(bpy)
     vertices, faces, uvs, uv_faces = _topology()
-    mesh = ro.attach_result_mesh(obj, faces, uvs, uv_faces)
+    mesh = ro.attach_result_mesh(obj, faces, uvs, uv_faces, np.zeros_like(vertices))
     ro.set_vertices(mesh, vertices)
     assert np.array_equal(np.array([tuple(v.co) for v in mesh.vertices], np.float32), vertices)
     ro.set_vertices(mesh, (vertices * 2).astype(np.float64))  # converted, not refused
@@ -305,9 +307,9 @@ def test_set_vertices_round_trip_and_wrong_sizes(bpy, ro, scene):
     with pytest.raises(ValueError, match="vertex indices"):
         ro.attach_result_mesh(obj, faces, uvs, uv_faces, vertices[:5])
     with pytest.raises(ValueError, match="UV indices"):
-        ro.attach_result_mesh(obj, faces, uvs[:3], uv_faces)
+        ro.attach_result_mesh(obj, faces, uvs[:3], uv_faces, vertices)
     with pytest.raises(ValueError, match="same vertex twice"):
-        ro.attach_result_mesh(obj, np.array([[0, 1, 1]]), uvs, uv_faces[:1])
+        ro.attach_result_mesh(obj, np.array([[0, 1, 1]]), uvs, uv_faces[:1], vertices)
 
 
 @pytest.mark.blender

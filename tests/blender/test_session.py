@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scenes import image_material, small_run_scene
+from scenes import small_run_scene, textured_floor
 
 EXT_NAME = "clipmesh_extension_session_test"
 REGISTER = True
@@ -43,13 +43,7 @@ def _sphere(bpy, level=1):
 
 
 def _textured_plane(bpy):
-    bpy.ops.mesh.primitive_plane_add(size=4.0, location=(0.0, 0.0, -1.2))
-    plane = bpy.context.view_layer.objects.active
-    plane.name = "Floor"
-    pixels = np.random.default_rng(1).random((8, 8, 4))
-    plane.data.materials.append(image_material(bpy, "floor", pixels))
-    plane.clipmesh.role = "FROZEN"
-    return plane
+    return textured_floor(bpy, size=4.0, z=-1.2)
 
 
 def _mesh_state(mesh) -> dict:
