@@ -17,6 +17,12 @@ PYTEST_PIN = $(shell grep -o '"pytest==[^"]*"' pyproject.toml | tr -d '"')
 # ships numpy 1.26.4, which is also the engine's pin.
 BLENDER42_PINS := bpy==4.2.0 numpy==1.26.4
 
+# The Khronos glTF validator the tests check every exported .glb with (tests/gltf_validator.py):
+# its npm package, pinned by tools/gltf_validator/package-lock.json, installed into that folder's
+# node_modules (git-ignored). The stamp lives inside node_modules, so removing it reinstalls.
+GLTF_VALIDATOR := tools/gltf_validator
+GLTF_STAMP := $(GLTF_VALIDATOR)/node_modules/.installed
+
 # The installable extension zip, built by Blender's own `extension build` (blender_ext.py ships in
 # the bpy wheel and runs with plain Python); the manifest's [build] section picks the files.
 DIST := dist
@@ -30,7 +36,7 @@ BLENDER_SCRIPTS := import importlib.util, pathlib; \
 
 .PHONY: setup test test-blender42 lint bench extension demo demo-check device-check device-wheels clean
 
-setup: $(STAMP)
+setup: $(STAMP) $(GLTF_STAMP)
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11 or run 'make PYTHON=/path/to/python3.11'"; exit 1; }
@@ -39,7 +45,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --disable-pip-version-check -e ".[test]"
 	touch $(STAMP)
 
-test: $(STAMP)
+$(GLTF_STAMP): $(GLTF_VALIDATOR)/package.json $(GLTF_VALIDATOR)/package-lock.json
+	@command -v npm >/dev/null || { echo "error: npm not found; install Node.js 18 or later (the tests' glTF validator runs on it)"; exit 1; }
+	cd $(GLTF_VALIDATOR) && npm ci --no-audit --no-fund --loglevel=error
+	touch $(GLTF_STAMP)
+
+test: $(STAMP) $(GLTF_STAMP)
 	$(PY) -m ruff check .
 	$(PY) -m pytest
 	$(MAKE) --no-print-directory test-blender42
@@ -52,7 +63,7 @@ $(STAMP42): pyproject.toml
 	touch $(STAMP42)
 
 # pytest finds the repository's pyproject.toml (markers, --strict-markers) from tests/blender.
-test-blender42: $(STAMP42) $(STAMP)
+test-blender42: $(STAMP42) $(STAMP) $(GLTF_STAMP)
 	CLIPMESH_TEST_WORKER_PYTHON=$(abspath $(PY)) $(PY42) -m pytest tests/blender -m "not processes"
 
 # Order-only: an existing .venv is enough (no reinstall, so no network, when pyproject.toml is
@@ -111,4 +122,5 @@ device-wheels: | $(STAMP)
 	$(PY) -m clipmesh.device_check.tree
 
 clean:
-	rm -rf $(VENV) $(VENV42) build $(DIST) *.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(VENV42) build $(DIST) *.egg-info .pytest_cache .ruff_cache \
+	  $(GLTF_VALIDATOR)/node_modules

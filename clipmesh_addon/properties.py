@@ -56,6 +56,22 @@ DEVICE_ITEMS = [
     ("mps", "MPS", "Apple Metal"),
     ("cpu", "CPU", "The processor (slow, but always there)"),
 ]
+# How the result's alpha is drawn once a run ends (clipmesh/io/alpha.py): the material's setup,
+# which Blender's glTF exporter turns into the glTF's alphaMode.
+ALPHA_ITEMS = [
+    (
+        "AUTO",
+        "Clip / Opaque",
+        "Opaque where the albedo's alpha is 1 everywhere, else alpha clip at 0.5: drawn right "
+        "in every real-time engine, with no sorting (glTF alphaMode OPAQUE or MASK)",
+    ),
+    (
+        "BLEND",
+        "Blend",
+        "Blended transparency, as the optimizer saw it: soft edges, but the mesh's triangles "
+        "sort badly in real-time engines (glTF alphaMode BLEND)",
+    ),
+]
 ROLE_ITEMS = [
     ("OPTIMIZE", "Optimize", "Shape and maps are generated from the prompt"),
     ("FROZEN", "Frozen", "Stays as it is and gives the others context"),
@@ -63,7 +79,8 @@ ROLE_ITEMS = [
 
 
 class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
-    """The run: prompt, schedule, cameras, model, prior, device, viewport updates."""
+    """The run: prompt, schedule, cameras, model, prior, device, viewport updates, and how the
+    result's alpha is drawn."""
 
     prompt: StringProperty(name="Prompt", description="What to generate", default="")
     preset: EnumProperty(
@@ -128,6 +145,12 @@ class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
         description="Iterations between viewport updates",
         default=10,
         min=1,
+    )
+    alpha: EnumProperty(
+        name="Transparency",
+        description="How the result's alpha is drawn once the run ends (and exported to glTF)",
+        items=ALPHA_ITEMS,
+        default="AUTO",
     )
 
 

@@ -23,6 +23,11 @@ colour space says. The normal map is data (Non-Color), so it is a float image: i
 copied as they are, six times faster than the float -> byte conversion of an 8-bit image, and
 without 8-bit banding in the shading. Packed, they become a PNG and an OpenEXR.
 
+While a run goes on, the material shows the albedo's alpha as the optimizer composites it
+(dithered). When it ends, :func:`apply_alpha_mode` sets the material up for the mode the final
+map asks for (``clipmesh/io/alpha.py``: opaque, alpha clip, or blended when the user keeps it),
+in the node patterns Blender's glTF exporter reads as the glTF's ``alphaMode``.
+
 bpy and numpy only.
 """
 
@@ -35,14 +40,19 @@ from collections.abc import Sequence
 import bpy
 import numpy as np
 
+from ..clipmesh.io.alpha import BLEND, MASK, OPAQUE, AlphaMode, alpha_mode, double_sided
+
 __all__ = [
     "RESULT_TAG",
     "UV_MAP_NAME",
+    "apply_alpha_mode",
     "assign_result_material",
     "attach_result_mesh",
     "create_result_material",
+    "image_alpha",
     "pack_images",
     "restore_original",
+    "set_alpha_mode",
     "set_pixels",
     "set_vertices",
 ]
@@ -66,6 +76,10 @@ _MODIFIERS_KEY = "clipmesh_disabled_modifiers"
 # (n + 1) / 2); a black normal map would tilt every normal.
 _ALBEDO_FILL = (0.8, 0.8, 0.8, 1.0)
 _NORMAL_FILL = (0.5, 0.5, 1.0, 1.0)
+# The result material's nodes that set_alpha_mode finds (by name) or adds.
+_ALBEDO_NODE = "Albedo"
+_BELOW_CUTOFF_NODE = "Alpha Below Cutoff"
+_CLIP_NODE = "Alpha Clip"
 
 
 def _index_array(name: str, array, columns: int) -> np.ndarray:
@@ -326,7 +340,7 @@ def create_result_material(
     if specular is not None:
         specular.default_value = 0.0
     albedo_node = nodes.new("ShaderNodeTexImage")
-    albedo_node.name = albedo_node.label = "Albedo"
+    albedo_node.name = albedo_node.label = _ALBEDO_NODE
     albedo_node.image = albedo
     albedo_node.location = (-400, 200)
     normal_node = nodes.new("ShaderNodeTexImage")
@@ -344,6 +358,113 @@ def create_result_material(
     links.new(normal_map.outputs["Normal"], bsdf.inputs["Normal"])
     links.new(bsdf.outputs["BSDF"], output.inputs["Surface"])
     return material, albedo, normal
+
+
+def _principled(material: bpy.types.Material) -> tuple[bpy.types.Node, bpy.types.Node]:
+    """(the albedo Image Texture node, the Principled BSDF) of a result material."""
+    tree = material.node_tree
+    albedo = tree.nodes.get(_ALBEDO_NODE) if tree is not None else None
+    bsdf = next((n for n in tree.nodes if n.type == "BSDF_PRINCIPLED"), None) if tree else None
+    if albedo is None or bsdf is None:
+        raise ValueError(
+            f"material {material.name!r} is not a result material (no {_ALBEDO_NODE!r} image "
+            "node or no Principled BSDF)"
+        )
+    return albedo, bsdf
+
+
+def set_alpha_mode(
+    material: bpy.types.Material, mode: AlphaMode, *, double_sided: bool = True
+) -> None:
+    """Set up a result material (:func:`create_result_material`'s) to draw its albedo's alpha
+    as ``mode``, in the node patterns Blender's glTF exporter reads as the glTF's
+    ``alphaMode`` (``io_scene_gltf2/blender/exp/material/search_node_tree.py``:
+    ``gather_alpha_info`` and ``detect_alpha_clip``, the same in Blender 4.2 and 5.0):
+
+    - ``OPAQUE``: the albedo's alpha unlinked, the BSDF's Alpha 1 (a constant 1 is OPAQUE).
+    - ``MASK``: Albedo Alpha -> Math *Less Than* ``cutoff`` -> Math *Subtract* ``1 - x`` ->
+      BSDF Alpha, i.e. 1 where alpha >= cutoff and 0 elsewhere, glTF's own rule (the
+      exporter's ``1 - (X < cutoff)`` pattern; it omits ``alphaCutoff`` when it is glTF's
+      default 0.5).
+    - ``BLEND``: Albedo Alpha -> BSDF Alpha directly (a texture alpha without a clip pattern
+      is BLEND), and EEVEE's blended render method (sorted, as a game engine would).
+
+    OPAQUE and MASK use the dithered render method (EEVEE's opaque path, with depth; a 0/1
+    alpha dithers to a clean cut). ``use_backface_culling`` is ``not double_sided``, which the
+    exporter writes as ``doubleSided``. Calling it again replaces the previous setup.
+
+    Raises:
+        ValueError: for a material that is not a result material.
+    """
+    albedo, bsdf = _principled(material)
+    tree = material.node_tree
+    alpha_in = bsdf.inputs["Alpha"]
+    for link in list(alpha_in.links):
+        tree.links.remove(link)
+    for name in (_BELOW_CUTOFF_NODE, _CLIP_NODE):
+        node = tree.nodes.get(name)
+        if node is not None:
+            tree.nodes.remove(node)
+    alpha_in.default_value = 1.0
+    if mode.mode == MASK:
+        below = tree.nodes.new("ShaderNodeMath")
+        below.name = below.label = _BELOW_CUTOFF_NODE
+        below.operation = "LESS_THAN"
+        below.inputs[1].default_value = mode.cutoff
+        below.location = (albedo.location.x + 250, albedo.location.y - 150)
+        clip = tree.nodes.new("ShaderNodeMath")
+        clip.name = clip.label = _CLIP_NODE
+        clip.operation = "SUBTRACT"
+        clip.inputs[0].default_value = 1.0
+        clip.location = (below.location.x + 180, below.location.y)
+        tree.links.new(albedo.outputs["Alpha"], below.inputs[0])
+        tree.links.new(below.outputs["Value"], clip.inputs[1])
+        tree.links.new(clip.outputs["Value"], alpha_in)
+    elif mode.mode == BLEND:
+        tree.links.new(albedo.outputs["Alpha"], alpha_in)
+    # EEVEE Next's setting (4.2+); blend_method is its deprecated predecessor.
+    material.surface_render_method = "BLENDED" if mode.mode == BLEND else "DITHERED"
+    material.use_backface_culling = not double_sided
+    log.debug("material %r: alpha %s", material.name, mode)
+
+
+def image_alpha(image: bpy.types.Image) -> np.ndarray:
+    """[h,w] float32 alpha channel of a 4-channel image (Blender's layout, row 0 at the
+    bottom).
+
+    Raises:
+        ValueError: for an image without 4 channels or without pixels.
+    """
+    width, height = image.size
+    if image.channels != 4 or width * height == 0:
+        raise ValueError(f"image {image.name!r}: expected RGBA pixels")
+    pixels = np.empty(width * height * 4, dtype=np.float32)
+    image.pixels.foreach_get(pixels)
+    return pixels.reshape(height, width, 4)[:, :, 3]
+
+
+def apply_alpha_mode(
+    material: bpy.types.Material,
+    albedo: bpy.types.Image,
+    mesh: bpy.types.Mesh,
+    *,
+    keep_blend: bool = False,
+) -> AlphaMode:
+    """Set up ``material`` for the alpha of ``albedo``'s pixels: :func:`set_alpha_mode` with
+    ``clipmesh.io.alpha.alpha_mode`` (blended only with ``keep_blend``), single-sided only
+    for an opaque closed ``mesh`` (triangles, as :func:`attach_result_mesh` makes them).
+
+    Returns:
+        The mode set.
+    """
+    mode = alpha_mode(image_alpha(albedo), keep_blend=keep_blend)
+    both_sides = True
+    if mode.mode == OPAQUE:
+        corners = np.empty(len(mesh.loops), dtype=np.int32)
+        mesh.loops.foreach_get("vertex_index", corners)
+        both_sides = double_sided(mode, corners.reshape(-1, 3))
+    set_alpha_mode(material, mode, double_sided=both_sides)
+    return mode
 
 
 def assign_result_material(obj: bpy.types.Object, material: bpy.types.Material) -> None:

@@ -76,6 +76,7 @@ class _Target:
 
     object_name: str
     mesh_name: str = ""
+    material_name: str = ""
     albedo_name: str = ""
     normal_name: str = ""
 
@@ -131,6 +132,8 @@ class Session:
     heard_at: float = field(default_factory=time.monotonic)
     # When a Stop that the worker has not answered ends the run regardless.
     stop_deadline: float | None = None
+    # The scene's Transparency setting at the start: blended alpha kept at the end, or not.
+    keep_blend: bool = False
 
     @classmethod
     def start(
@@ -159,7 +162,14 @@ class Session:
             raise SessionError(f"{error}; set the worker's Python in the preferences") from None
         targets = {i: _Target(o.name) for i, o in enumerate(request.objects) if not o.frozen}
         map_size = int(request.config["texture_res"])
-        session = cls(request, worker, targets, map_size, hang_timeout_s=settings.hang_timeout_s)
+        session = cls(
+            request,
+            worker,
+            targets,
+            map_size,
+            hang_timeout_s=settings.hang_timeout_s,
+            keep_blend=context.scene.clipmesh.alpha == "BLEND",
+        )
         fields, arrays = messages.encode_start(request)
         if not worker.send("start", fields, arrays):
             session._fail("the worker exited before it could be given the scene")
@@ -310,7 +320,7 @@ class Session:
                 result_objects.assign_result_material(obj, material)
                 target = self.targets[index]
                 target.mesh_name, target.albedo_name = mesh.name, albedo.name
-                target.normal_name = normal.name
+                target.material_name, target.normal_name = material.name, normal.name
         except (ProtocolError, LookupError, ValueError) as error:
             self._fail(str(error))
 
@@ -352,10 +362,31 @@ class Session:
         names = [n for t in self.targets.values() for n in (t.albedo_name, t.normal_name) if n]
         return [bpy.data.images[n] for n in names if n in bpy.data.images]
 
+    def _set_alpha_modes(self) -> None:
+        """Each result material drawn as its final albedo's alpha asks (opaque, alpha clip, or
+        blended when the user keeps it; ``result_objects.apply_alpha_mode``): what the viewport
+        shows and what the glTF exporter writes. A partial result gets it too: it is what the
+        user keeps."""
+        for target in self.targets.values():
+            material = bpy.data.materials.get(target.material_name)
+            albedo = bpy.data.images.get(target.albedo_name)
+            mesh = bpy.data.meshes.get(target.mesh_name)
+            if material is None or albedo is None or mesh is None:
+                continue  # no topology yet, or the user removed them during the run
+            try:
+                mode = result_objects.apply_alpha_mode(
+                    material, albedo, mesh, keep_blend=self.keep_blend
+                )
+            except (ValueError, RuntimeError) as error:
+                log.warning("could not set the alpha mode of %r: %s", material.name, error)
+            else:
+                log.info("%r: alpha %s", target.object_name, mode.mode)
+
     def _end(self, state: str, message: str) -> None:
         self.status.state = state
         self.status.message = message
         self.status.eta_s = None
+        self._set_alpha_modes()
         # Generated images live only in memory until packed: saving the .blend would lose them.
         try:
             result_objects.pack_images(*self._images())

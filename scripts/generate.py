@@ -3,6 +3,7 @@
     blender --background scene.blend --python scripts/generate.py -- \\
         --prompt "a wooden chair" --objects Chair --frozen Floor --out result.blend \\
         [--preset draft] [--distance 5 12] [--fov 30 90] [--glb result.glb] [--preview result.png]
+        [--alpha auto|blend]
 
 or the same with plain Python and the bpy module (``--scene`` opens the .blend)::
 
@@ -47,6 +48,12 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     parser.add_argument("--out", type=Path, required=True, help="the .blend to write")
     parser.add_argument("--glb", type=Path, help="also export the optimized objects as .glb")
     parser.add_argument("--preview", type=Path, help="also render a preview .png (Cycles)")
+    parser.add_argument(
+        "--alpha",
+        choices=("auto", "blend"),
+        help="how the result's alpha is drawn: auto (default: opaque, or alpha clip at 0.5 "
+        "where the map has transparency) or blend (blended transparency, as optimized)",
+    )
     parser.add_argument("--preset", choices=sorted(presets), default="draft")
     for name in ("iterations", "batch", "render_res", "texture_res", "seed", "update_every"):
         parser.add_argument("--" + name.replace("_", "-"), dest=name, type=int)
@@ -128,6 +135,8 @@ def configure(settings, args: argparse.Namespace, config) -> None:
         settings.clip_model, settings.clip_tag = name, tag or ""
     if args.device:
         settings.device = args.device
+    if args.alpha:
+        settings.alpha = args.alpha.upper()
     if args.prior:
         settings.use_prior = True
         settings.prior_checkpoint = str(args.prior.resolve())
@@ -167,11 +176,18 @@ def status_printer():
 
 
 def export_glb(path: Path, objects: list) -> None:
-    """Write the objects as binary glTF with Blender's own exporter (textures embedded)."""
+    """Write the objects as binary glTF with Blender's own exporter (textures embedded).
+
+    With MikkTSpace tangents (the frame the normal map was made in: an engine that generates
+    its own may differ, and the Khronos validator warns of exactly that); the material's alpha
+    mode is what the run's end set up (``result_objects.set_alpha_mode``), which the exporter
+    reads from the nodes."""
     bpy.ops.object.select_all(action="DESELECT")
     for obj in objects:
         obj.select_set(True)
-    bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True)
+    bpy.ops.export_scene.gltf(
+        filepath=str(path), export_format="GLB", use_selection=True, export_tangents=True
+    )
 
 
 def main(argv: list[str]) -> int:

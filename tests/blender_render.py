@@ -206,19 +206,87 @@ def render_cycles(
     factory scene first.
     """
     import bpy
-    from mathutils import Matrix
 
     if extension not in EXTENSIONS:
         raise ValueError(f"extension must be one of {sorted(EXTENSIONS)}, got {extension!r}")
     if pixel_filter not in ("point", "box"):
         raise ValueError(f"pixel_filter must be 'point' or 'box', got {pixel_filter!r}")
-
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    scene = bpy.context.scene
-    _setup_scene(bpy, scene, resolution, samples, pixel_filter, threads)
-
     mesh = _build_mesh(bpy, vertices, faces, uvs, uv_faces)
     mesh.materials.append(_build_material(bpy, texture, extension))
+    return _render(bpy, mesh, eye, target, fov_deg, resolution, samples, up, pixel_filter, threads)
+
+
+def render_cycles_normals(
+    vertices, faces, uvs, uv_faces, normal_map, *, eye, target, fov_deg: float,
+    resolution: int = 256, up=(0.0, 0.0, 1.0),
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """Cycles' shading normals of a smooth-shaded mesh after Blender's Normal Map node.
+
+    The material feeds a tangent-space normal map ``normal_map`` [h, w, 3] (stored as
+    (n + 1) / 2, row 0 at the top; a Non-Color float image, linear filtering, repeat) through
+    a Normal Map node (tangent space, the mesh's UV map, strength 1), and emits the world
+    normal it outputs as ``n / 2 + 1 / 2``; one sample at each pixel centre.
+
+    Returns:
+        (normals [H, W, 3] float32 world space, row 0 at the top; covered [H, W] bool).
+    """
+    import bpy
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    mesh = _build_mesh(bpy, vertices, faces, uvs, uv_faces)
+    mesh.shade_smooth()
+    mesh.materials.append(_normal_pass_material(bpy, normal_map))
+    rgba = _render(bpy, mesh, eye, target, fov_deg, resolution, 1, up, "point", None)
+    covered = rgba[..., 3] > 0.5
+    normals = 2.0 * rgba[..., :3] / np.maximum(rgba[..., 3:], 1e-6) - 1.0
+    return np.where(covered[..., None], normals, 0.0).astype(np.float32), covered
+
+
+def _normal_pass_material(bpy, normal_map):
+    normal_map = np.asarray(normal_map, dtype=np.float32)
+    height, width = normal_map.shape[:2]
+    rgba = np.ones((height, width, 4), dtype=np.float32)
+    rgba[..., :3] = normal_map
+    image = bpy.data.images.new("normal_map", width=width, height=height, alpha=True,
+                                float_buffer=True, is_data=True)  # fmt: skip
+    image.colorspace_settings.name = "Non-Color"
+    image.pixels.foreach_set(rgba[::-1].ravel())
+    image.update()
+    material = bpy.data.materials.new("normal_pass")
+    if material.node_tree is None:
+        material.use_nodes = True
+    nodes, links = material.node_tree.nodes, material.node_tree.links
+    nodes.clear()
+    tex = nodes.new("ShaderNodeTexImage")
+    tex.image = image
+    tex.interpolation = "Linear"
+    tex.extension = "REPEAT"
+    normal = nodes.new("ShaderNodeNormalMap")
+    normal.space = "TANGENT"
+    normal.uv_map = "UVMap"
+    normal.inputs["Strength"].default_value = 1.0
+    encode = nodes.new("ShaderNodeVectorMath")
+    encode.operation = "MULTIPLY_ADD"
+    encode.inputs[1].default_value = (0.5, 0.5, 0.5)
+    encode.inputs[2].default_value = (0.5, 0.5, 0.5)
+    emission = nodes.new("ShaderNodeEmission")
+    emission.inputs["Strength"].default_value = 1.0
+    output = nodes.new("ShaderNodeOutputMaterial")
+    output.target = "ALL"
+    links.new(tex.outputs["Color"], normal.inputs["Color"])
+    links.new(normal.outputs["Normal"], encode.inputs[0])
+    links.new(encode.outputs["Vector"], emission.inputs["Color"])
+    links.new(emission.outputs["Emission"], output.inputs["Surface"])
+    return material
+
+
+def _render(bpy, mesh, eye, target, fov_deg, resolution, samples, up, pixel_filter, threads):
+    """Render ``mesh`` (with its material) in the current, empty scene; RGBA, row 0 at top."""
+    from mathutils import Matrix
+
+    scene = bpy.context.scene
+    _setup_scene(bpy, scene, resolution, samples, pixel_filter, threads)
     obj = bpy.data.objects.new("reference", mesh)
     scene.collection.objects.link(obj)
 
@@ -249,3 +317,35 @@ def render_cycles(
         finally:
             bpy.data.images.remove(result)
     return np.ascontiguousarray(pixels.reshape(height, width, 4)[::-1])
+
+
+def blender_tangent_space(vertices, faces, uvs, uv_faces) -> dict[str, np.ndarray]:
+    """Blender's own tangent space of a smooth-shaded triangle mesh: ``Mesh.calc_tangents()``
+    (MikkTSpace) and its vertex normals, through the bpy module.
+
+    Returns ``tangent`` [F*3,3] and ``sign`` [F*3] (the bitangent sign) per face corner in
+    face order (corner 3 f + k is corner k of face f), ``normal`` [F*3,3] the corner normals
+    the tangents were made with, and ``vertex_normal`` [V,3]. The mesh is removed afterwards.
+    """
+    import bpy
+
+    mesh = _build_mesh(bpy, vertices, faces, uvs, uv_faces)
+    try:
+        mesh.shade_smooth()
+        mesh.calc_tangents(uvmap="UVMap")
+        n_loops, n_verts = len(mesh.loops), len(mesh.vertices)
+        out = {
+            "tangent": np.empty(3 * n_loops, np.float32),
+            "sign": np.empty(n_loops, np.float32),
+            "normal": np.empty(3 * n_loops, np.float32),
+            "vertex_normal": np.empty(3 * n_verts, np.float32),
+        }
+        mesh.loops.foreach_get("tangent", out["tangent"])
+        mesh.loops.foreach_get("bitangent_sign", out["sign"])
+        mesh.loops.foreach_get("normal", out["normal"])
+        mesh.vertex_normals.foreach_get("vector", out["vertex_normal"])
+    finally:
+        bpy.data.meshes.remove(mesh)
+    for key in ("tangent", "normal", "vertex_normal"):
+        out[key] = out[key].reshape(-1, 3)
+    return out

@@ -11,6 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from glb import read_glb
+from gltf_validator import assert_valid
+from PIL import Image
 
 from clipmesh.geometry import LimitSurface, triangulate_loops
 from clipmesh.io import read_obj
@@ -95,7 +98,8 @@ def test_subdivision_benchmark_prints_its_json_schema():
 
 def test_generate_writes_a_textured_result_and_resumes(tmp_path):
     """The whole command in-process, with the tiny model saved as a local weights file (the
-    same loading path as real models): OBJ + MTL + PNG maps, config, preview, checkpoint."""
+    same loading path as real models): OBJ + MTL + PNG maps, a .glb the Khronos validator
+    passes, config, preview, checkpoint."""
     from safetensors.torch import save_file
     from small_runs import small_run_flags
     from tiny_clip import TINY_MODEL_NAME, make_tiny_clip
@@ -122,6 +126,7 @@ def test_generate_writes_a_textured_result_and_resumes(tmp_path):
         "sphere.mtl",
         "sphere_albedo.png",
         "sphere_normal.png",
+        "sphere.glb",
         "config.json",
         "run.json",
         "preview.png",
@@ -132,9 +137,25 @@ def test_generate_writes_a_textured_result_and_resumes(tmp_path):
     assert config["prompt"] == "a red cube" and config["iterations"] == 4
     first = (out / "sphere.obj").read_text()
     assert first.count("\nv ") == 642 and "mtllib sphere.mtl" in first
+    report = assert_valid(out / "sphere.glb")
+    assert report.counts == {"error": 0, "warning": 0, "info": 0, "hint": 0}, report.describe()
+    # The template's alpha (0.85) has not left (0.5, 0.99] in 4 iterations: a mask, in the
+    # .glb and in the MTL, whose map_d is the albedo's alpha binarized at the cutoff.
+    (material,) = read_glb(out / "sphere.glb").doc["materials"]
+    assert (material["alphaMode"], material["alphaCutoff"]) == ("MASK", 0.5)
+    assert "map_d sphere_albedo.png" in (out / "sphere.mtl").read_text().splitlines()
+    with Image.open(out / "sphere_albedo.png") as picture:
+        assert set(np.unique(np.asarray(picture)[..., 3]).tolist()) <= {0, 255}
     # Resuming a finished run changes nothing.
     assert main(["generate", "--resume", str(out)]) == 0
     assert (out / "sphere.obj").read_text() == first
+    # Resuming with --alpha blend exports the same result with its alpha blended.
+    assert main(["generate", "--resume", str(out), "--alpha", "blend"]) == 0
+    assert (out / "sphere.obj").read_text() == first
+    assert_valid(out / "sphere.glb")
+    (material,) = read_glb(out / "sphere.glb").doc["materials"]
+    assert material["alphaMode"] == "BLEND" and "alphaCutoff" not in material
+    assert "# alpha: blended (map_d)" in (out / "sphere.mtl").read_text().splitlines()
 
 
 def test_generate_without_the_weights_says_what_to_fetch_once(tmp_path):

@@ -60,7 +60,11 @@ def _reference_uint8(x: np.ndarray) -> np.ndarray:
     return np.clip(np.round(np.asarray(x, dtype=np.float64) * 255), 0, 255).astype(np.uint8)
 
 
-def _write_octahedron(folder: Path, name: str = "shape", with_normal: bool = True) -> dict:
+def _write_octahedron(
+    folder: Path, name: str = "shape", with_normal: bool = True, alpha: str = "blend"
+) -> dict:
+    """The octahedron with ``_maps()``; its alpha kept blended (as it is, the MTL's
+    ``map_d``) unless asked: the alpha modes have tests of their own."""
     uvs, uv_faces = _octahedron_uvs()
     albedo, normal = _maps()
     return write_object(
@@ -73,6 +77,7 @@ def _write_octahedron(folder: Path, name: str = "shape", with_normal: bool = Tru
         albedo,
         normal if with_normal else None,
         None,
+        alpha=alpha,
     )
 
 
@@ -190,6 +195,44 @@ def test_write_object_files_and_statements(tmp_path):
     paths = _write_octahedron(tmp_path / "plain", with_normal=False)
     assert "normal" not in paths
     assert not any("map_Bump" in line for line in paths["mtl"].read_text().splitlines())
+
+
+def _mtl_and_alpha(paths: dict) -> tuple[list[str], np.ndarray]:
+    with Image.open(paths["albedo"]) as picture:
+        alpha = np.asarray(picture)[..., 3]
+    return paths["mtl"].read_text().splitlines(), alpha
+
+
+def test_an_opaque_albedo_gets_no_map_d(tmp_path):
+    uvs, uv_faces = _octahedron_uvs()
+    albedo, _ = _maps()
+    albedo[..., 3] = 0.995  # above 0.99 everywhere
+    paths = write_object(
+        tmp_path, "shape", OCTA_VERTICES, OCTA_FACES, uvs, uv_faces, albedo, alpha="auto"
+    )
+    mtl, alpha = _mtl_and_alpha(paths)
+    assert "d 1" in mtl and not any(line.startswith("map_d") for line in mtl)
+    assert "# alpha: opaque (no map_d)" in mtl
+    np.testing.assert_array_equal(alpha, _reference_uint8(albedo[..., 3]))
+
+
+def test_a_mask_binarizes_the_pngs_alpha_at_the_cutoff(tmp_path):
+    # MTL has no alpha test and readers blend map_d: a 0/1 alpha blends as the mask draws.
+    paths = _write_octahedron(tmp_path, alpha="auto")
+    mtl, alpha = _mtl_and_alpha(paths)
+    assert "map_d shape_albedo.png" in mtl and "d 1" in mtl
+    albedo, _ = _maps()
+    np.testing.assert_array_equal(alpha, np.where(albedo[..., 3] >= 0.5, 255, 0))
+    with Image.open(paths["albedo"]) as picture:  # the colour stays as it was
+        np.testing.assert_array_equal(
+            np.asarray(picture)[..., :3], _reference_uint8(albedo)[..., :3]
+        )
+
+
+def test_blend_keeps_the_alpha_as_it_is(tmp_path):
+    mtl, alpha = _mtl_and_alpha(_write_octahedron(tmp_path))  # the default: blend
+    assert "map_d shape_albedo.png" in mtl and "# alpha: blended (map_d)" in mtl
+    np.testing.assert_array_equal(alpha, _reference_uint8(_maps()[0][..., 3]))
 
 
 @pytest.mark.parametrize(
@@ -407,6 +450,18 @@ def test_blender_import_without_normal_map(tmp_path):
     assert not [n for n in tree.nodes if n.bl_idname == "ShaderNodeNormalMap"]
     (bsdf,) = [n for n in tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"]
     assert _linked_from(tree, bsdf, "Alpha") is not None
+
+
+@pytest.mark.blender
+def test_blender_imports_an_opaque_material_without_alpha(tmp_path):
+    uvs, uv_faces = _octahedron_uvs()
+    albedo, _ = _maps()
+    albedo[..., 3] = 1.0
+    paths = write_object(tmp_path, "shape", OCTA_VERTICES, OCTA_FACES, uvs, uv_faces, albedo)
+    _, obj = _import_with_blender(paths["obj"])
+    tree = obj.data.materials[0].node_tree
+    (bsdf,) = [n for n in tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"]
+    assert _linked_from(tree, bsdf, "Alpha") is None
 
 
 # ---------------------------------------------------------------------------------------------

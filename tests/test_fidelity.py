@@ -16,9 +16,10 @@ from clipmesh.geometry.primitives import cube
 from clipmesh.optim import Config
 from clipmesh.optim.loop import generate, training_cameras
 from clipmesh.optim.losses import UniformLaplacian
-from clipmesh.optim.state import ObjectState, _vertex_normals, scene_mesh
+from clipmesh.optim.state import ObjectState, scene_mesh
 from clipmesh.render import RenderMesh, held_out_camera, render
 from clipmesh.render.shading import two_sided_normals
+from clipmesh.render.tangents import vertex_normals
 from clipmesh.scene import Scene, SceneObject, template_sphere
 
 
@@ -137,7 +138,7 @@ def test_frozen_cube_and_plane_render_as_their_own_mesh_and_come_back_identical(
     faces = torch.tensor(mesh.faces)
     own = RenderMesh(
         positions=world,
-        normals=_vertex_normals(world, faces),
+        normals=vertex_normals(world, faces),
         tris=faces,
         uvs=torch.tensor(mesh.uvs, dtype=torch.float32),
         uv_faces=torch.tensor(mesh.uv_faces),

@@ -13,6 +13,7 @@ from small_runs import small_config, small_sphere
 from tiny_clip import make_tiny_guidance
 
 from clipmesh.geometry import grid, uv_sphere
+from clipmesh.maps import island_mask
 from clipmesh.optim import Config
 from clipmesh.optim.loop import NumericalError, OutOfMemory, generate
 from clipmesh.optim.preview import render_result
@@ -77,14 +78,24 @@ def test_every_trainable_combination_runs_and_moves_only_its_parts(guidance, tra
 
 def test_results_carry_the_maps_as_rendered(guidance):
     """The result's maps are the blurred ones the guidance saw (the paper's kernel 5, sigma
-    3), not the raw parameters with their random start's texel noise."""
+    3), not the raw parameters with their random start's texel noise. Before any iteration
+    no texel was seen and none inside the islands is filled: wherever the blur reads only
+    island texels, the result is the blurred start (nearer the islands' edges it reads the
+    bake margin, tests/test_maps.py)."""
     config = small_config(iterations=0)
     result = generate(Scene([small_sphere()], "a red cube"), config, guidance=guidance).objects[0]
     # The same start, built as generate builds it from the run's seed.
     state = ObjectState.build(small_sphere(), config, torch.device("cpu"), np.random.default_rng(0))
     raw = state.albedo.detach().numpy()
     blurred = gaussian_blur(state.albedo.detach(), 5, 3.0).numpy()
-    assert np.allclose(result.albedo, blurred, atol=1e-6)
+    island = island_mask(state.uvs, state.uv_faces, *raw.shape[:2]).numpy()
+    # Texels whose 5 x 5 blur footprint lies inside the islands (the map's edge reflects).
+    padded = np.pad(island, 2, mode="reflect")
+    inner = np.ones_like(island)
+    for dy, dx in itertools.product(range(5), range(5)):
+        inner &= padded[dy : dy + island.shape[0], dx : dx + island.shape[1]]
+    assert inner.sum() > island.size // 2
+    assert np.allclose(result.albedo[inner], blurred[inner], atol=1e-6)
     assert not np.allclose(result.albedo, raw, atol=1e-2)
     assert result.albedo[..., :3].std() < 0.5 * raw[..., :3].std()  # the noise is smoothed
 

@@ -39,6 +39,13 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="without torch's deterministic algorithms (Config.deterministic=False)",
     )
+    fill = sub.add_parser("fill", help="the map fill (margin, seams) against a draft iteration")
+    fill.add_argument("--json", action="store_true", help="print one JSON object")
+    fill.add_argument("--repeats", type=int, default=5)
+    fill.add_argument("--device", default="cpu")
+    fill.add_argument(
+        "--no-iteration", action="store_true", help="skip the draft iteration (slow on a CPU)"
+    )
     prior = sub.add_parser("prior", help="diffusion-prior sampling: full against DDIM")
     prior.add_argument("--json", action="store_true", help="print one JSON object")
     prior.add_argument("--ddim-steps", type=int, default=50)
@@ -83,6 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         from . import prior as bench_prior
 
         json.dump(bench_prior.run(args.ddim_steps, device=args.device), sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+    if args.name == "fill":
+        from . import fill as bench_fill
+
+        result = bench_fill.run(args.repeats, args.device, iteration=not args.no_iteration)
+        json.dump(result, sys.stdout)
         sys.stdout.write("\n")
         return 0
     if args.name == "iteration":

@@ -1,4 +1,11 @@
-"""``python -m clipmesh generate``: a prompt (and optional meshes) in, OBJ + MTL + PNG out.
+"""``python -m clipmesh generate``: a prompt (and optional meshes) in, OBJ + MTL + PNG and a
+.glb per object out.
+
+The .glb is always written, beside the object's OBJ (``{name}.glb``): the output is a folder
+of per-object files already, and the .glb is the one of them a game engine loads as it is
+(tangents for the normal map, the alpha mode, the maps embedded), for the cost of a second
+copy of the maps. ``--alpha`` picks how both draw the alpha (``clipmesh/io/alpha.py``); with
+``--resume`` it writes a finished result again, drawn the new way.
 
 The run's inputs are written to ``DIR/run.json`` first, so ``--resume DIR`` can rebuild the
 same scene and continue from ``DIR/checkpoint.pt``.
@@ -13,6 +20,7 @@ from pathlib import Path
 
 from ..geometry import triangulate_loops
 from ..io import read_obj
+from ..io.alpha import ALPHA_OPTIONS
 from ..io.export import write_json, write_objects, write_preview_grid
 from ..optim.config import PRESETS, Config, parse_clip_spec, preset
 from ..scene import Scene, SceneObject, template_sphere
@@ -46,7 +54,7 @@ def add_parser(subparsers) -> None:
         help="optimize meshes and maps toward a prompt",
         description="Optimize the template sphere (or the given meshes) and their texture and "
         "normal maps until their renders match the prompt under CLIP, then write OBJ + MTL + "
-        "PNG maps per object, the config as JSON and a preview grid.",
+        "PNG maps and a .glb per object, the config as JSON and a preview grid.",
     )
     parser.add_argument("--prompt", help="what to make, e.g. 'a red chair'")
     parser.add_argument("--preset", choices=sorted(PRESETS), default="standard")
@@ -83,6 +91,12 @@ def add_parser(subparsers) -> None:
         parser.add_argument("--" + name.replace("_", "-"), type=int)
     add_range_options(parser)
     parser.add_argument("--device", help="auto (default), cpu, cuda or mps")
+    parser.add_argument(
+        "--alpha",
+        choices=ALPHA_OPTIONS,
+        help="how the exported alpha is drawn: auto (default: opaque, or a mask at 0.5 where "
+        "the albedo has transparency) or blend (blended, as optimized)",
+    )
     parser.add_argument(
         "--offline",
         action="store_true",
@@ -173,6 +187,8 @@ def run(args: argparse.Namespace) -> int:
         saved = _read_run(out)
         prompt, meshes, frozen = saved["prompt"], saved["meshes"], saved["frozen"]
         config = Config.from_dict(saved["config"])
+        # Run files written before --alpha existed: the default.
+        alpha = args.alpha or saved.get("alpha", "auto")
     else:
         if not args.prompt or not args.out:
             log.error("error: --prompt and --out are needed (or --resume DIR)")
@@ -181,10 +197,17 @@ def run(args: argparse.Namespace) -> int:
         meshes = [str(p.resolve()) for p in args.mesh]
         frozen = [str(p.resolve()) for p in args.frozen]
         config = config_from_args(args)
+        alpha = args.alpha or "auto"
         out.mkdir(parents=True, exist_ok=True)
         write_json(
             out / RUN_FILE,
-            {"prompt": prompt, "meshes": meshes, "frozen": frozen, "config": config.to_dict()},
+            {
+                "prompt": prompt,
+                "meshes": meshes,
+                "frozen": frozen,
+                "config": config.to_dict(),
+                "alpha": alpha,
+            },
         )
     scene = build_scene(prompt, [Path(p) for p in meshes], [Path(p) for p in frozen])
     write_json(out / "config.json", {"prompt": prompt, **config.to_dict()})
@@ -224,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
         for bar in bars:
             bar.close()
 
-    write_objects(out, result.objects)
+    write_objects(out, result.objects, alpha=alpha, glb=True)
     centre, radius = scene.bounding_sphere()
     images = render_result(scene, result.objects, orbit_cameras(centre, radius, 8))
     write_preview_grid(out / "preview.png", images.numpy(), columns=4)

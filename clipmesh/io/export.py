@@ -1,4 +1,5 @@
-"""Writing an optimization result to a folder: OBJ + MTL + PNG maps, preview grids, JSON.
+"""Writing an optimization result to a folder: OBJ + MTL + PNG maps (and a .glb), preview
+grids, JSON.
 
 Every file is written atomically: into a temporary file in the destination folder, flushed and
 fsynced, then moved over the destination with ``os.replace``. A crash or an exception part way
@@ -23,6 +24,18 @@ them, read in its source and checked by ``tests/test_export.py`` with bpy 5.0.1:
   (or the Blender side of this project, which builds its own materials) must set the normal
   image to Non-Color for exact shading; MTL has no statement for it.
 
+The alpha follows ``clipmesh.io.alpha.alpha_mode``, the same choice as the glTF's
+``alphaMode``. An opaque map gets no ``map_d`` (``d 1``: drawn opaque). With ``alpha="auto"``
+(the command line's default) a map with transparency is a mask: the albedo PNG's alpha is
+binarized at the cutoff and ``map_d`` points at it, since MTL has no alpha test and every
+reader blends ``map_d``, and a blended 0/1 alpha draws as the mask. ``alpha="blend"`` (the
+function's default, so that the evaluation scores the maps as optimized) keeps the alpha as
+it is, blended through ``map_d``.
+
+With ``glb=True`` the object is also written as ``{name}.glb`` (``clipmesh/io/gltf.py``):
+MikkTSpace tangents (``clipmesh/render/tangents.py``) for its normal map, the same PNGs
+embedded, the alpha mode as above.
+
 ``illum 1`` (colour, no highlights), ``Ks 0 0 0`` and ``Ns 0`` keep the imported material as
 matte as the renderer's Lambert + ambient shading. UVs need no flip: the renderer's convention
 (UV (0, 0) at the bottom-left of an image whose row 0 is the top, docs/RENDERING.md) is OBJ's
@@ -44,7 +57,18 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from .alpha import (
+    ALPHA_OPTIONS,
+    BLEND,
+    MASK,
+    OPAQUE,
+    AlphaMode,
+    alpha_mode,
+    binarize_alpha,
+    double_sided,
+)
 from .atomic import atomic_write
+from .gltf import GltfMesh, split_vertices, write_glb
 from .obj import write_obj
 
 __all__ = [
@@ -140,8 +164,12 @@ def write_object(
     albedo: Any,
     normal_map: Any | None = None,
     normals: Any | None = None,
+    *,
+    alpha: str = "blend",
+    glb: bool = False,
 ) -> dict[str, Path]:
-    """Write one textured mesh as ``{name}.obj``, ``{name}.mtl`` and its PNG maps.
+    """Write one textured mesh as ``{name}.obj``, ``{name}.mtl`` and its PNG maps, and with
+    ``glb`` as ``{name}.glb`` too.
 
     The images are written first, then the MTL, then the OBJ, so that a crash part way leaves
     the previous OBJ (if any) or none, never an OBJ referring to files not yet written. See the
@@ -157,12 +185,18 @@ def write_object(
         uv_faces: [F,3] per-corner indices into ``uvs``.
         albedo: [H,W,4] RGBA in [0, 1], row 0 at the top, straight alpha (alpha = coverage).
         normal_map: [H,W,3] tangent-space normal map stored as (n + 1) / 2, or None.
-        normals: [N,3] per-vertex normals for the OBJ, or None.
+        normals: [N,3] per-vertex normals for the OBJ (and the .glb: they should be the ones
+            the normal map was made on), or None (the .glb then gets Blender's smooth normals).
+        alpha: ``"blend"`` keeps the albedo's alpha as it is (blended), ``"auto"`` makes it
+            opaque or a mask as the map asks (see the module docstring).
+        glb: also write ``{name}.glb``.
 
     Returns:
         The written paths: keys ``"obj"``, ``"mtl"``, ``"albedo"`` and, with a normal map,
-        ``"normal"``.
+        ``"normal"``, with ``glb`` ``"glb"``.
     """
+    if alpha not in ALPHA_OPTIONS:
+        raise ValueError(f"alpha must be one of {', '.join(ALPHA_OPTIONS)}, got {alpha!r}")
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     base = sanitize_name(name)
@@ -195,19 +229,27 @@ def write_object(
         "mtl": folder / f"{base}.mtl",
         "albedo": folder / f"{base}_albedo.png",
     }
+    mode = alpha_mode(albedo[..., 3], keep_blend=alpha == "blend")
+    if mode.mode == MASK:
+        albedo = np.concatenate(
+            [albedo[..., :3], binarize_alpha(albedo[..., 3:], mode.cutoff)], axis=-1
+        )
     write_png(paths["albedo"], albedo)
     mtl = [
         "# written by clipmesh",
+        f"# alpha: {_alpha_comment(mode)}",
         f"newmtl {base}",
         "Ka 0 0 0",
         "Kd 1 1 1",  # multiplied with map_Kd by most readers; Blender replaces it by the map
         "Ks 0 0 0",
         "Ns 0",
-        "d 1",  # the per-texel transparency comes from map_d
+        "d 1",  # opaque, or the per-texel transparency comes from map_d
         "illum 1",
         f"map_Kd {paths['albedo'].name}",
-        f"map_d {paths['albedo'].name}",  # readers take the alpha channel of an RGBA map_d
     ]
+    if mode.mode != OPAQUE:
+        # Readers take the alpha channel of an RGBA map_d.
+        mtl.append(f"map_d {paths['albedo'].name}")
     if normal_map is not None:
         normal_map = _as_numpy(normal_map)
         _check_image("normal_map", normal_map, 3)
@@ -227,13 +269,78 @@ def write_object(
         material_library=paths["mtl"].name,
         material=base,
     )
+    if glb:
+        paths["glb"] = folder / f"{base}.glb"
+        mesh = _glb_mesh(base, vertices, normals, faces, uvs, uv_faces, paths, mode)
+        write_glb(paths["glb"], [mesh])
     log.debug("wrote %s", ", ".join(str(p) for p in paths.values()))
     return paths
 
 
-def write_objects(folder: str | os.PathLike, objects: Any) -> None:
+def _alpha_comment(mode: AlphaMode) -> str:
+    if mode.mode == MASK:
+        return f"mask at {mode.cutoff:g} (map_d: the albedo's alpha, binarized)"
+    return "blended (map_d)" if mode.mode == BLEND else "opaque (no map_d)"
+
+
+def _glb_mesh(
+    name: str,
+    vertices: np.ndarray,
+    normals: np.ndarray | None,
+    faces: np.ndarray,
+    uvs: np.ndarray,
+    uv_faces: np.ndarray,
+    paths: dict[str, Path],
+    mode: AlphaMode,
+) -> GltfMesh:
+    """The .glb mesh of a written object: its vertices split per MikkTSpace tangent group, the
+    PNGs just written (``paths``) embedded."""
+    # The renderer's torch code: imported here, where a .glb is asked for.
+    import torch
+
+    from ..render.tangents import mikktspace, vertex_normals
+
+    positions = torch.from_numpy(np.asarray(vertices, dtype=np.float64))
+    corners = torch.from_numpy(np.asarray(faces, dtype=np.int64))
+    if normals is None:
+        unit = vertex_normals(positions, corners)
+    else:
+        unit = torch.nn.functional.normalize(
+            torch.from_numpy(np.asarray(normals, dtype=np.float64)), dim=-1
+        )
+    frames = mikktspace(
+        positions,
+        unit,
+        corners,
+        torch.from_numpy(np.asarray(uvs, dtype=np.float64)),
+        torch.from_numpy(np.asarray(uv_faces, dtype=np.int64)),
+    )
+    split = split_vertices(
+        vertices,
+        unit.numpy(),
+        uvs,
+        *(_as_numpy(getattr(frames, f)) for f in ("tangent", "sign", "index", "vertex", "uv")),
+    )
+    glb_positions, glb_normals, tangents, glb_uvs, indices = split
+    return GltfMesh(
+        name=name,
+        positions=glb_positions,
+        normals=glb_normals,
+        tangents=tangents,
+        uvs=glb_uvs,
+        indices=indices,
+        albedo_png=paths["albedo"].read_bytes(),
+        normal_png=paths["normal"].read_bytes() if "normal" in paths else None,
+        alpha=mode,
+        double_sided=double_sided(mode, faces),
+    )
+
+
+def write_objects(
+    folder: str | os.PathLike, objects: Any, *, alpha: str = "blend", glb: bool = False
+) -> None:
     """Write each of a run's objects (``optim.ObjectResult``: its rendered mesh, UVs, maps and
-    normals) with :func:`write_object`."""
+    normals) with :func:`write_object` (``alpha`` and ``glb`` as there)."""
     for obj in objects:
         write_object(
             folder,
@@ -245,6 +352,8 @@ def write_objects(folder: str | os.PathLike, objects: Any) -> None:
             obj.albedo,
             obj.normal_map,
             obj.normals,
+            alpha=alpha,
+            glb=glb,
         )
 
 

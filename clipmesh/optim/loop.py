@@ -33,7 +33,7 @@ from ..render.camera import (
     shift_cameras,
 )
 from ..render.renderer import render
-from ..render.shading import tangent_corner_index
+from ..render.tangents import tangent_groups
 from ..scene import Scene
 from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from .config import Config
@@ -68,10 +68,11 @@ class ObjectResult:
         normals: [N,3] their unit normals.
         faces, uvs, uv_faces: its topology and UVs.
         control_vertices: [n,3] the optimized control mesh.
-        albedo: [H,W,4] RGBA and normal_map: [H,W,3], in [0,1]: the maps as they were
-            rendered (``ObjectState.render_maps``: optimized maps blurred by the paper's
-            kernel), so what a user gets looks as the guidance saw it; the raw parameters
-            keep the random start's texel noise, which the blur hid from the guidance.
+        albedo: [H,W,4] RGBA and normal_map: [H,W,3], in [0,1]: optimized maps as
+            ``ObjectState.result_maps`` gives them: blurred by the paper's kernel as the
+            guidance saw them, then the texels whose blur read unseen texels and those
+            outside the UV islands filled (a bake margin across seams, docs/RENDERING.md
+            "Map fill"); the user's frozen maps as given.
     """
 
     name: str
@@ -284,7 +285,7 @@ class _Loop:
         run = _Run(laplacian=config.laplacian_start)
         checkpoint = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir else None
         if resume and checkpoint is not None and checkpoint.exists():
-            _restore(load_checkpoint(checkpoint), params, optimizer, generator, run)
+            _restore(load_checkpoint(checkpoint), params, optimizer, generator, run, states)
             log.info("resumed from %s at iteration %d", checkpoint, run.iteration)
         centre, radius = scene.bounding_sphere()
         # Without the high-resolution step (an ablation), views render at CLIP's input size.
@@ -320,9 +321,9 @@ class _Loop:
         if self.topology is None:
             self.topology = (
                 edge_neighbours(mesh.tris),
-                tangent_corner_index(mesh.tris, mesh.uv_faces, len(mesh.positions)),
+                tangent_groups(mesh.tris, mesh.uvs, mesh.uv_faces),
             )
-        mesh.neighbours, mesh.tangent_keys = self.topology
+        mesh.neighbours, mesh.tangent_groups = self.topology
         parts = _losses(ctx, mesh, it, run.laplacian)
         loss = sum(parts.values())
         self.optimizer.zero_grad(set_to_none=True)
@@ -330,6 +331,8 @@ class _Loop:
         # undone below): on a GPU, reading the loss first would wait for the forward pass
         # before the backward could be queued. One host sync an iteration, here.
         loss.backward()
+        for s in ctx.states:
+            s.note_seen()
         self.optimizer.step()
         for s in ctx.states:
             s.clamp_maps()
@@ -343,7 +346,7 @@ class _Loop:
         # The checkpoint before the report: a run stopped from the callback can resume here.
         every = config.checkpoint_every
         if self.checkpoint is not None and every and run.iteration % every == 0:
-            state = _checkpoint_state(self.params, self.optimizer, ctx.generator, run)
+            state = _checkpoint_state(self.params, self.optimizer, ctx.generator, run, ctx.states)
             save_checkpoint(self.checkpoint, state)
         return parts
 
@@ -569,7 +572,7 @@ def _object_result(state: ObjectState, config: Config) -> ObjectResult:
     obj = state.obj
     with torch.no_grad():
         _, normals = state.rendered_points(world=False)
-        albedo, normal_map = state.render_maps(config)
+        albedo, normal_map = state.result_maps(config)
 
     def array(kept: np.ndarray | None, rendered: torch.Tensor, trains: bool) -> np.ndarray:
         if kept is not None and not trains:
@@ -618,9 +621,11 @@ def _load_snapshot(snapshot, params, optimizer) -> None:
     optimizer.load_state_dict(copy.deepcopy(snapshot["optimizer"]))
 
 
-def _checkpoint_state(params, optimizer, generator, run: _Run) -> dict:
+def _checkpoint_state(params, optimizer, generator, run: _Run, states: list[ObjectState]) -> dict:
     return {
         "params": [p.detach().cpu() for p in params],
+        # Which texels of the trainable maps some gradient reached, object by object.
+        "seen": [[m.cpu() for m in s.seen_masks()] for s in states],
         "optimizer": optimizer.state_dict(),
         "generator": generator.get_state(),
         "iteration": run.iteration,
@@ -631,9 +636,18 @@ def _checkpoint_state(params, optimizer, generator, run: _Run) -> dict:
     }
 
 
-def _restore(state: dict, params, optimizer, generator, run: _Run) -> None:
+def _restore(
+    state: dict, params, optimizer, generator, run: _Run, states: list[ObjectState]
+) -> None:
     if len(state["params"]) != len(params):
         raise ValueError("the checkpoint does not match this scene (different parameters)")
+    seen = state.get("seen")
+    if seen is not None and len(seen) != len(states):
+        raise ValueError("the checkpoint does not match this scene (different objects)")
+    if seen is None:
+        log.info("the checkpoint keeps no seen masks: every texel counts as seen")
+    for index, s in enumerate(states):
+        s.restore_seen(None if seen is None else seen[index])
     with torch.no_grad():
         for p, saved in zip(params, state["params"], strict=True):
             if p.shape != saved.shape:

@@ -9,8 +9,10 @@ import torch
 import xatlas
 
 from ..geometry import LimitSurface
+from ..maps import TexelFill
 from ..render.augment import gaussian_blur
 from ..render.renderer import RenderMesh
+from ..render.tangents import vertex_normals
 from ..scene import SceneObject, initial_albedo
 from .config import Config
 from .losses import UniformLaplacian
@@ -26,14 +28,14 @@ def _atlas(obj: SceneObject) -> tuple[np.ndarray, np.ndarray]:
     return uvs.astype(np.float64), indices.astype(np.int64)
 
 
-def _vertex_normals(positions: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Area-weighted vertex normals [V,3] of a triangle mesh (for the no-limit ablation)."""
-    a, b, c = (positions[faces[:, k]] for k in range(3))
-    face_normal = torch.linalg.cross(b - a, c - a)
-    normals = torch.zeros_like(positions)
-    for k in range(3):
-        normals = normals.index_add(0, faces[:, k], face_normal)
-    return normals / normals.norm(dim=1, keepdim=True).clamp_min(1e-12)
+def _erode(mask: torch.Tensor, radius: int) -> torch.Tensor:
+    """[H,W] bool: the texels of ``mask`` whose (2 radius + 1)^2 square lies in ``mask`` (the
+    map's outside counts as in): those a blur of that reach computes from ``mask`` alone."""
+    if radius <= 0:
+        return mask
+    outside = (~mask).to(torch.float32)[None, None]
+    hit = torch.nn.functional.max_pool2d(outside, 2 * radius + 1, stride=1, padding=radius)
+    return hit[0, 0] == 0
 
 
 def unit_frame(vertices: np.ndarray) -> tuple[np.ndarray, float]:
@@ -71,6 +73,9 @@ class ObjectState:
             ``control / frame_scale + frame_centre``.
         laplacian: the regularizer on the control mesh.
         fixed: world positions and normals of an object whose vertices do not train.
+        albedo_seen, normal_seen: [H,W] bool per trainable map, the texels some gradient
+            ever reached (``note_seen``); None for a map that does not train. Not
+            parameters: the optimizer never sees them.
     """
 
     obj: SceneObject
@@ -87,9 +92,17 @@ class ObjectState:
     frame_scale: float
     laplacian: UniformLaplacian
     fixed: tuple[torch.Tensor, torch.Tensor] | None = None
+    albedo_seen: torch.Tensor | None = None
+    normal_seen: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         self._start = self.control.detach().cpu().numpy().astype(np.float64)
+        for name, param in (("albedo_seen", self.albedo), ("normal_seen", self.normal_map)):
+            if getattr(self, name) is None and param.requires_grad:
+                seen = torch.zeros(param.shape[:2], dtype=torch.bool, device=param.device)
+                setattr(self, name, seen)
+        # The fill of this object's maps by map size: its lookups depend only on the UVs.
+        self._fills: dict[tuple[int, int], TexelFill] = {}
 
     @classmethod
     def build(
@@ -144,13 +157,70 @@ class ObjectState:
         )
         if not moves:
             # Its own mesh where the user put it: world positions from float64, as Blender
-            # places it, then the smooth normals the reference computes for every mesh.
+            # places it, then Blender's smooth normals.
             world = torch.tensor(obj.world_vertices(), dtype=torch.float32, device=device)
-            state.fixed = (world, _vertex_normals(world, state.faces))
+            state.fixed = (world, vertex_normals(world, state.faces))
         return state
 
     def parameters(self) -> list[torch.Tensor]:
         return [t for t in (self.control, self.albedo, self.normal_map) if t.requires_grad]
+
+    @torch.no_grad()
+    def note_seen(self) -> None:
+        """After a backward pass: mark the texels of each trainable map that its gradient
+        reached (a texel no view sampled, through the blur and the mip levels, gets exactly
+        0). On the device, no host sync."""
+        for param, seen in ((self.albedo, self.albedo_seen), (self.normal_map, self.normal_seen)):
+            if seen is not None and param.grad is not None:
+                seen |= param.grad.ne(0).any(-1)
+
+    def seen_masks(self) -> list[torch.Tensor]:
+        """The seen masks [H,W] of the trainable maps, albedo first (for checkpoints)."""
+        return [m for m in (self.albedo_seen, self.normal_seen) if m is not None]
+
+    @torch.no_grad()
+    def restore_seen(self, masks: list[torch.Tensor] | None) -> None:
+        """Set the seen masks from ``seen_masks()`` of a checkpoint; None (a checkpoint from
+        before they were kept) marks every texel seen, so the fill overwrites nothing inside
+        the islands that training may have painted."""
+        own = self.seen_masks()
+        if masks is None:
+            for mask in own:
+                mask.fill_(True)
+            return
+        if [tuple(m.shape) for m in masks] != [tuple(m.shape) for m in own]:
+            raise ValueError("the checkpoint does not match this scene (different seen masks)")
+        for mask, saved in zip(own, masks, strict=True):
+            mask.copy_(saved.to(device=mask.device, dtype=torch.bool))
+
+    @torch.no_grad()
+    def result_maps(self, config: Config) -> tuple[torch.Tensor, torch.Tensor]:
+        """The maps a result carries, the normal map stored as (n + 1) / 2: an optimized map
+        blurred as ``render_maps`` blurs it (what the guidance saw), then filled
+        (``maps.TexelFill``: texels whose blur read an unseen texel from the trusted ones
+        around them, a bake margin that continues each island across its seams, the rest of
+        the atlas); the user's frozen maps as they are. Blurring first keeps every texel a
+        view sampled exactly as rendered (filling first would change them where the blur
+        reaches past the seen ones); the normal map is filled in its trained [-1,1] form
+        (the fill takes convex combinations, so the form does not matter beyond rounding)."""
+        albedo, normal_map = self.albedo.detach(), self.normal_map.detach()
+        blur = config.blur_kernel, config.blur_sigma
+        reach = config.blur_kernel // 2
+        if self.albedo.requires_grad:
+            albedo = gaussian_blur(albedo, *blur)
+            albedo = self.map_fill(albedo)(albedo, _erode(self.albedo_seen, reach))
+        if self.normal_map.requires_grad:
+            normal_map = gaussian_blur(normal_map, *blur)
+            normal_map = self.map_fill(normal_map)(normal_map, _erode(self.normal_seen, reach))
+        return albedo, (normal_map + 1.0) * 0.5
+
+    def map_fill(self, tex: torch.Tensor) -> TexelFill:
+        """The fill for maps of ``tex``'s size [H,W,C] on this object's rendered mesh, built on
+        first use."""
+        size = (int(tex.shape[0]), int(tex.shape[1]))
+        if size not in self._fills:
+            self._fills[size] = TexelFill.build(self.faces, self.uvs, self.uv_faces, *size)
+        return self._fills[size]
 
     def rendered_points(self, world: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Positions and unit normals [N,3] of the rendered mesh, in world (or object)
@@ -166,9 +236,11 @@ class ObjectState:
         else:
             centre = torch.as_tensor(self.frame_centre, dtype=control.dtype, device=control.device)
             control = control / self.frame_scale + centre
-        if self.surface is None:
-            return control, _vertex_normals(control, self.faces)
-        return self.surface(control), self.surface.normals(control)
+        points = control if self.surface is None else self.surface(control)
+        # Blender's smooth normals of the rendered mesh, not the limit surface's exact ones:
+        # they are what Blender, the .glb and engines shade the result with, and the frame
+        # the normal map is trained in (render/tangents.py).
+        return points, vertex_normals(points, self.faces)
 
     def object_vertices(self) -> np.ndarray:
         """[n,3] float64 control vertices in object coordinates: the user's own plus what
@@ -200,11 +272,14 @@ class ObjectState:
     @torch.no_grad()
     def clamp_maps(self) -> None:
         """Keep the maps in range after each step: colours and alpha in [0, 1], normals in
-        [-1, 1] (the reference's clamps)."""
+        [-1, 1] (the reference's clamps), and the normals' z at least 0: the reference clamps
+        z in its shader; clamped in the map instead, the map holds what was rendered and
+        shades the same in Blender and engines, which do not clamp."""
         if self.albedo.requires_grad:
             self.albedo.clamp_(0.0, 1.0)
         if self.normal_map.requires_grad:
             self.normal_map.clamp_(-1.0, 1.0)
+            self.normal_map[..., 2].clamp_(min=0.0)
 
 
 def scene_mesh(states: list[ObjectState], config: Config) -> RenderMesh:

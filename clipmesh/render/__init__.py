@@ -20,7 +20,8 @@ from .camera import (
 )
 from .raster import Fragments, depth_peel, interpolate, rasterize, rasterize_fragments
 from .renderer import Rendered, RenderMesh, render
-from .shading import composite_layers, diffuse, perturb_normals, vertex_tangents
+from .shading import composite_layers, diffuse, perturb_normals
+from .tangents import TangentFrames, TangentGroups, mikktspace, tangent_groups, vertex_normals
 from .texture import build_mipmaps, texture
 
 __all__ = [
@@ -28,6 +29,8 @@ __all__ = [
     "Fragments",
     "RenderMesh",
     "Rendered",
+    "TangentFrames",
+    "TangentGroups",
     "antialias",
     "apply_image_offsets",
     "build_mipmaps",
@@ -43,6 +46,7 @@ __all__ = [
     "interpolate",
     "light_directions",
     "look_at",
+    "mikktspace",
     "perspective",
     "perturb_normals",
     "random_backgrounds",
@@ -50,7 +54,8 @@ __all__ = [
     "rasterize_fragments",
     "render",
     "sample_cameras",
+    "tangent_groups",
     "texture",
     "transform",
-    "vertex_tangents",
+    "vertex_normals",
 ]

@@ -23,11 +23,11 @@ from .shading import (
     diffuse,
     perturb_normals,
     two_sided_normals,
-    vertex_tangents,
 )
+from .tangents import TangentFrames, TangentGroups, mikktspace
 from .texture import build_mipmaps, texture
 
-__all__ = ["RenderMesh", "Rendered", "render"]
+__all__ = ["RenderMesh", "Rendered", "render", "shading_normals"]
 
 #: The colour of untextured views (the paper renders half of each early batch flat grey).
 UNTEXTURED_GREY = 0.5
@@ -39,7 +39,8 @@ class RenderMesh:
 
     Attributes:
         positions: [V,3] world-space vertex positions (differentiable).
-        normals: [V,3] vertex normals, e.g. the exact limit normals (any length > 0).
+        normals: [V,3] unit vertex normals (``tangents.vertex_normals``: Blender's, so that
+            the MikkTSpace frame is the one Blender and engines apply the normal map in).
         tris: [F,3] int64 triangles, counter-clockwise from outside.
         uvs: [T,2] UV points; uv_faces: [F,3] their index per face corner.
         albedo: [H,W,4] RGBA texture, straight (not premultiplied) alpha, row 0 at the top;
@@ -48,7 +49,7 @@ class RenderMesh:
             list, one per material (None entries: no normal map for that material).
         neighbours: [F,3] ``edge_neighbours(tris)``; computed on first use when None.
         material: [F] int64 material of each triangle (indexes the map lists), or None.
-        tangent_keys: ``shading.tangent_corner_index(tris, uv_faces, V)``, for normal maps;
+        tangent_groups: ``tangents.tangent_groups(tris, uvs, uv_faces)``, for normal maps;
             computed on use when None. Like ``neighbours`` it depends on the topology only,
             so an optimizer computes both once (each costs a sort and a wait on a GPU).
     """
@@ -62,7 +63,7 @@ class RenderMesh:
     normal_map: Tensor | list[Tensor | None] | None = None
     neighbours: Tensor | None = None
     material: Tensor | None = None
-    tangent_keys: tuple[Tensor, Tensor, Tensor] | None = None
+    tangent_groups: TangentGroups | None = None
 
 
 @dataclass
@@ -119,8 +120,8 @@ def render(
     frames = faces = None
     if light_pos is not None:
         if mesh.normal_map is not None:
-            frames = vertex_tangents(
-                mesh.positions, tris, mesh.uvs, mesh.uv_faces, keys=mesh.tangent_keys
+            frames = mikktspace(
+                mesh.positions, mesh.normals, tris, mesh.uvs, mesh.uv_faces, mesh.tangent_groups
             )
         faces = _Faces(mesh.positions, tris, cameras.eye.to(clip))
 
@@ -209,11 +210,58 @@ class _Faces:
         self.eye = eye
 
 
+def _mapped_normals(
+    mesh: RenderMesh,
+    frags: Fragments,
+    tris: Tensor,
+    frames: TangentFrames | None,
+    lookup: _TextureLookup,
+    uv: Tensor,
+) -> Tensor:
+    """[N,3] unit normals of the fragments, the normal map applied in the MikkTSpace frame."""
+    normal = interpolate(mesh.normals, frags, tris)
+    if frames is None:
+        return normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    tangent = interpolate(frames.tangent, frags, frames.index)
+    sign = torch.sign(interpolate(frames.sign, frags, frames.index))
+    normal_rgb = lookup("normal_map", frags, uv, FLAT_NORMAL)
+    return perturb_normals(normal, tangent, sign, normal_rgb)
+
+
+def shading_normals(
+    mesh: RenderMesh,
+    cameras: Cameras,
+    resolution: int,
+    *,
+    boundary: str = "wrap",
+    filter: str = "linear",
+) -> tuple[Tensor, Tensor]:
+    """The normal pass: the world-space shading normal at each pixel's nearest surface, the
+    normal map applied (before two-sided shading), as ``render`` lights it.
+
+    Returns:
+        (normals [B,H,W,3], zero where nothing is covered; covered [B,H,W] bool).
+    """
+    clip = transform(mesh.positions, cameras.clip_matrix)
+    tris = mesh.tris.to(device=clip.device, dtype=torch.int64)
+    frags = depth_peel(clip, tris, resolution, 1)[0]
+    frames = None
+    if mesh.normal_map is not None:
+        frames = mikktspace(
+            mesh.positions, mesh.normals, tris, mesh.uvs, mesh.uv_faces, mesh.tangent_groups
+        )
+    lookup = _TextureLookup(mesh, clip, tris, boundary, filter)
+    uv = interpolate(mesh.uvs, frags, mesh.uv_faces)
+    normals = frags.scatter(_mapped_normals(mesh, frags, tris, frames, lookup, uv))
+    covered = frags.scatter(torch.ones_like(frags.depth)[:, None])[..., 0] > 0
+    return normals, covered
+
+
 def _shade(
     mesh: RenderMesh,
     frags: Fragments,
     tris: Tensor,
-    frames,
+    frames: TangentFrames | None,
     faces: _Faces | None,
     light_pos: Tensor | None,
     textured: Tensor | None,
@@ -231,14 +279,7 @@ def _shade(
     if light_pos is None:
         return albedo, alpha
 
-    normal = interpolate(mesh.normals, frags, tris)
-    if frames is not None:
-        tangent = interpolate(frames.tangent, frags, frames.index)
-        sign = torch.sign(interpolate(frames.sign, frags, frames.index))
-        normal_rgb = lookup("normal_map", frags, uv, FLAT_NORMAL)
-        normal = perturb_normals(normal, tangent, sign, normal_rgb)
-    else:
-        normal = normal / normal.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    normal = _mapped_normals(mesh, frags, tris, frames, lookup, uv)
     position = interpolate(mesh.positions, frags, tris)
     to_eye = faces.eye[frags.view] - position
     normal = two_sided_normals(normal, faces.normals[frags.triangle], to_eye)

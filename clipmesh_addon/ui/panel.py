@@ -66,6 +66,7 @@ class CLIPMESH_PT_settings(_Sidebar, bpy.types.Panel):
         layout.prop(settings, "seed")
         layout.prop(settings, "device")
         layout.prop(settings, "update_every")
+        layout.prop(settings, "alpha")
 
 
 class CLIPMESH_PT_model(_Sidebar, bpy.types.Panel):

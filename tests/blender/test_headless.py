@@ -153,8 +153,11 @@ def test_the_options_land_on_the_scene_settings(bpy, extension, script):
     assert tuple(settings.camera_distance) == pytest.approx(offline.distance)
     assert tuple(settings.camera_fov) == pytest.approx(offline.fov_deg)
     assert (settings.clip_model, settings.clip_tag) == ("offline-shapes", "")
+    assert settings.alpha == "AUTO"
     argv += ["--distance", "2.5", "4", "--fov", "20", "45", "--clip", "ViT-B-32:openai"]
+    argv += ["--alpha", "blend"]
     script.configure(settings, script.parse_args(argv, config.PRESETS), config)
+    assert settings.alpha == "BLEND"
     assert tuple(settings.camera_distance) == (2.5, 4.0)
     assert tuple(settings.camera_fov) == (20.0, 45.0)
     assert (settings.clip_model, settings.clip_tag) == ("ViT-B-32", "openai")

@@ -141,7 +141,7 @@ def test_the_settings_panel_shows_the_schedule_and_camera_fields(bpy, settings, 
     assert all(data == settings for data, _, _ in shown)
     names = [(name, index) for _, name, index in shown]
     assert all(name in settings.bl_rna.properties for name, _ in names)
-    for name in (*FIELDS, "preset"):
+    for name in (*FIELDS, "preset", "alpha"):
         assert (name, -1) in names
     for name in FRAMING:
         assert (name, 0) in names and (name, 1) in names

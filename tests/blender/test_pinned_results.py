@@ -12,7 +12,10 @@ Locations are dyadic numbers and scales powers of two, with no rotation, so that
 transform is exact in binary. Before issue 14 Blender sent world-space vertices and the
 worker solved them back to local space, which rounds vertices by up to one float32 ulp
 under most other transforms; that solve was the one change of results the refactor made, and
-on this scene it is exact, so the digests made before the refactor still hold.
+on this scene it is exact, so the digests made before the refactor held through it. Issue 16
+changed the results on purpose (Blender's normals and MikkTSpace tangents in the renderer, the
+exported maps filled) and pinned them again, on an AVX2 machine: the AVX512 digests of before
+could not be remade there and were dropped.
 
 The pins are SHA-256 digests of the arrays Blender holds after the run (result vertices, the
 albedo and normal pixels), keyed by what makes float results differ between machines: the

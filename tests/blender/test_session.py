@@ -121,7 +121,12 @@ def test_two_object_scene_end_to_end(bpy, scene, session_module, worker, monkeyp
     bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
     albedo_node = bsdf.inputs["Base Color"].links[0].from_node
     assert albedo_node.type == "TEX_IMAGE"
-    assert bsdf.inputs["Alpha"].links[0].from_node == albedo_node
+    # The run's end drew the alpha as the final map asks (clipmesh/io/alpha.py): 6 iterations
+    # keep the template's 0.85 transparent, so a mask, Albedo Alpha -> (x < 0.5) -> 1 - x.
+    assert _pixels(albedo_node.image)[..., 3].min() < 0.99
+    clip = bsdf.inputs["Alpha"].links[0].from_node
+    assert (clip.type, clip.operation) == ("MATH", "SUBTRACT")
+    assert clip.inputs[1].links[0].from_node.inputs[0].links[0].from_node == albedo_node
     normal_map = bsdf.inputs["Normal"].links[0].from_node
     assert normal_map.type == "NORMAL_MAP" and normal_map.space == "TANGENT"
     normal_node = normal_map.inputs["Color"].links[0].from_node
