@@ -85,33 +85,45 @@ def _build_mesh(bpy, vertices, faces, uvs, uv_faces):
     return mesh
 
 
-def _build_material(bpy, texture, extension):
-    texture = np.asarray(texture, dtype=np.float32)
-    if texture.ndim != 3 or texture.shape[2] not in (3, 4):
-        raise ValueError(f"texture must be [h, w, 3 or 4], got {texture.shape}")
-    height, width = texture.shape[:2]
-    # Only the colour is used (emission ignores alpha); alpha 1 keeps Blender from
-    # (un)premultiplying anything.
+def _data_image(bpy, name, pixels):
+    """A float Non-Color image of ``pixels`` [h, w, 3 or 4] (row 0 at the top), alpha 1: no
+    conversion on the way in, nothing (un)premultiplied."""
+    pixels = np.asarray(pixels, dtype=np.float32)
+    if pixels.ndim != 3 or pixels.shape[2] not in (3, 4):
+        raise ValueError(f"texture must be [h, w, 3 or 4], got {pixels.shape}")
+    height, width = pixels.shape[:2]
     rgba = np.ones((height, width, 4), dtype=np.float32)
-    rgba[..., :3] = texture[..., :3]
-    image = bpy.data.images.new(
-        "reference_texture", width=width, height=height, alpha=True, float_buffer=True
-    )
+    rgba[..., :3] = pixels[..., :3]
+    image = bpy.data.images.new(name, width=width, height=height, alpha=True, float_buffer=True)
     image.colorspace_settings.name = "Non-Color"
     image.alpha_mode = "STRAIGHT"
     image.pixels.foreach_set(rgba[::-1].ravel())  # Blender stores the bottom row first
     image.update()
+    return image
 
-    material = bpy.data.materials.new("reference")
+
+def _emitting_material(bpy, name):
+    """(material, nodes, links): a new material with an empty node tree."""
+    material = bpy.data.materials.new(name)
     # Blender 5.0 gives every new material a node tree and deprecates use_nodes.
     if material.node_tree is None:
         material.use_nodes = True
-    nodes, links = material.node_tree.nodes, material.node_tree.links
-    nodes.clear()
+    material.node_tree.nodes.clear()
+    return material, material.node_tree.nodes, material.node_tree.links
+
+
+def _image_node(nodes, image, extension):
     tex = nodes.new("ShaderNodeTexImage")
     tex.image = image
     tex.interpolation = "Linear"
     tex.extension = EXTENSIONS[extension]
+    return tex
+
+
+def _build_material(bpy, texture, extension):
+    # Only the colour is used (emission ignores alpha).
+    material, nodes, links = _emitting_material(bpy, "reference")
+    tex = _image_node(nodes, _data_image(bpy, "reference_texture", texture), extension)
     emission = nodes.new("ShaderNodeEmission")
     emission.inputs["Strength"].default_value = 1.0
     output = nodes.new("ShaderNodeOutputMaterial")
@@ -244,24 +256,8 @@ def render_cycles_normals(
 
 
 def _normal_pass_material(bpy, normal_map):
-    normal_map = np.asarray(normal_map, dtype=np.float32)
-    height, width = normal_map.shape[:2]
-    rgba = np.ones((height, width, 4), dtype=np.float32)
-    rgba[..., :3] = normal_map
-    image = bpy.data.images.new("normal_map", width=width, height=height, alpha=True,
-                                float_buffer=True, is_data=True)  # fmt: skip
-    image.colorspace_settings.name = "Non-Color"
-    image.pixels.foreach_set(rgba[::-1].ravel())
-    image.update()
-    material = bpy.data.materials.new("normal_pass")
-    if material.node_tree is None:
-        material.use_nodes = True
-    nodes, links = material.node_tree.nodes, material.node_tree.links
-    nodes.clear()
-    tex = nodes.new("ShaderNodeTexImage")
-    tex.image = image
-    tex.interpolation = "Linear"
-    tex.extension = "REPEAT"
+    material, nodes, links = _emitting_material(bpy, "normal_pass")
+    tex = _image_node(nodes, _data_image(bpy, "normal_map", normal_map), "wrap")
     normal = nodes.new("ShaderNodeNormalMap")
     normal.space = "TANGENT"
     normal.uv_map = "UVMap"

@@ -1,4 +1,5 @@
-"""Test meshes beyond the engine's primitives: curved open fans, high-valence bipyramids."""
+"""Test meshes beyond the engine's primitives: curved open fans, high-valence bipyramids, a
+bumpy limit surface with a UV seam."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ __all__ = [
     "bbox_diagonal",
     "bipyramid",
     "boundary_fan",
+    "bumpy_limit_surface",
     "chamfer",
     "height",
     "perturbed",
@@ -61,3 +63,19 @@ def perturbed(vertices: np.ndarray, scale: float, seed: int = 0) -> np.ndarray:
 
 def bbox_diagonal(vertices: np.ndarray) -> float:
     return float(np.linalg.norm(vertices.max(0) - vertices.min(0)))
+
+
+def bumpy_limit_surface(level: int = 1):
+    """A 24 x 16 UV sphere bumped in 3 x 2 lobes, as a float64 ``LimitSurface`` at ``level``:
+    (surface, control [V,3] tensor). The seam is at +X, the poles on Z."""
+    import torch
+
+    from clipmesh.geometry import LimitSurface, uv_sphere
+
+    sphere = uv_sphere(24, 16)
+    v = sphere.vertices
+    theta, phi = np.arccos(np.clip(v[:, 2], -1, 1)), np.arctan2(v[:, 1], v[:, 0])
+    control = v * (1.0 + 0.15 * np.sin(3 * theta) * np.cos(2 * phi))[:, None]
+    surface = LimitSurface(sphere.faces, len(v), level, uvs=sphere.uvs,
+                           uv_faces=sphere.uv_faces, dtype=torch.float64)  # fmt: skip
+    return surface, torch.from_numpy(control)

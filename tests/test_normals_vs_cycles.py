@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 from blender_render import render_cycles_normals
+from meshes import bumpy_limit_surface
 
-from clipmesh.geometry import LimitSurface, uv_sphere
 from clipmesh.render.camera import Cameras, look_at, perspective, transform
 from clipmesh.render.raster import depth_peel, interpolate
 from clipmesh.render.renderer import RenderMesh, shading_normals
@@ -26,16 +26,6 @@ pytestmark = pytest.mark.blender
 RES = 160
 #: The issue's bound on the mean angle, degrees.
 MAX_MEAN_DEG = 1.0
-
-
-def bumpy_surface():
-    sphere = uv_sphere(24, 16)
-    v = sphere.vertices
-    theta, phi = np.arccos(np.clip(v[:, 2], -1, 1)), np.arctan2(v[:, 1], v[:, 0])
-    control = v * (1.0 + 0.15 * np.sin(3 * theta) * np.cos(2 * phi))[:, None]
-    surface = LimitSurface(sphere.faces, len(v), 2, uvs=sphere.uvs, uv_faces=sphere.uv_faces,
-                           dtype=torch.float64)  # fmt: skip
-    return surface, torch.from_numpy(control)
 
 
 def normal_map(size: int = 64) -> np.ndarray:
@@ -115,7 +105,7 @@ def interior(mask: np.ndarray) -> np.ndarray:
     ("eye", "fov"), [((2.6, 0.4, 1.2), 45.0), ((-1.2, -2.4, -1.6), 55.0)], ids=["seam", "below"]
 )
 def test_shading_normals_match_cycles_normal_map_node(eye, fov):
-    surface, control = bumpy_surface()
+    surface, control = bumpy_limit_surface(level=2)
     positions = surface(control)
     faces = torch.from_numpy(surface.faces)
     uvs = torch.from_numpy(np.asarray(surface.uvs)).double()

@@ -5,22 +5,16 @@ import numpy as np
 import pytest
 import torch
 from blender_render import render_cycles
+from meshes import bumpy_limit_surface
 
-from clipmesh.geometry import LimitSurface, uv_sphere
 from clipmesh.render.camera import Cameras, look_at, perspective
 from clipmesh.render.renderer import RenderMesh, render
 
 RES = 256
 
 
-def bumpy_limit_surface():
-    sphere = uv_sphere(24, 16)
-    v = sphere.vertices
-    theta, phi = np.arccos(np.clip(v[:, 2], -1, 1)), np.arctan2(v[:, 1], v[:, 0])
-    control = v * (1.0 + 0.15 * np.sin(3 * theta) * np.cos(2 * phi))[:, None]
-    surface = LimitSurface(sphere.faces, len(v), 1, uvs=sphere.uvs, uv_faces=sphere.uv_faces,
-                           dtype=torch.float64)  # fmt: skip
-    control = torch.from_numpy(control)
+def bumpy_surface():
+    surface, control = bumpy_limit_surface(level=1)
     return surface(control), surface.normals(control), surface
 
 
@@ -35,7 +29,7 @@ def smooth_texture(size=32, seed=0):
     ("eye", "fov"), [((2.2, -2.6, 1.5), 50.0), ((-0.8, 1.9, -2.4), 65.0)], ids=["above", "below"]
 )
 def test_matches_cycles(eye, fov):
-    positions, normals, surface = bumpy_limit_surface()
+    positions, normals, surface = bumpy_surface()
     texture = smooth_texture()
     target = (0.0, 0.0, 0.1)
 
