@@ -50,7 +50,7 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     parser.add_argument("--preview", type=Path, help="also render a preview .png (Cycles)")
     parser.add_argument(
         "--alpha",
-        choices=("auto", "blend"),
+        choices=_engine_module("io.alpha").ALPHA_OPTIONS,
         help="how the result's alpha is drawn: auto (default: opaque, or alpha clip at 0.5 "
         "where the map has transparency) or blend (blended transparency, as optimized)",
     )
@@ -180,7 +180,7 @@ def export_glb(path: Path, objects: list) -> None:
 
     With MikkTSpace tangents (the frame the normal map was made in: an engine that generates
     its own may differ, and the Khronos validator warns of exactly that); the material's alpha
-    mode is what the run's end set up (``result_objects.set_alpha_mode``), which the exporter
+    mode is what the run's end set up (``result_objects.apply_alpha_mode``), which the exporter
     reads from the nodes."""
     bpy.ops.object.select_all(action="DESELECT")
     for obj in objects:

@@ -342,7 +342,7 @@ def test_result_maps_blur_then_fill_what_the_blur_drew_from_unseen_texels():
 
     blurred = gaussian_blur(raw_albedo, 5, 3.0)
     assert torch.equal(albedo, fill(blurred, trusted(state.albedo_seen)))
-    expected = (fill(gaussian_blur(raw_normal, 5, 3.0), trusted(state.normal_seen)) + 1) * 0.5
+    expected = fill((gaussian_blur(raw_normal, 5, 3.0) + 1) * 0.5, trusted(state.normal_seen))
     assert torch.equal(normal_map, expected)
     # Every texel a view sampled (its blur read seen texels only) is as the guidance saw it.
     keep = trusted(state.albedo_seen) & fill.island

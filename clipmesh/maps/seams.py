@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from ..render.antialias import twin_half_edges
 from .islands import work_dtype
 
 __all__ = ["UVBoundary", "across_seam", "seam_edges", "uv_boundary"]
@@ -50,29 +51,10 @@ class UVBoundary:
     twin_third: Tensor
 
 
-def _half_edges(faces: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """The half-edges of faces [F,3] (edge k runs from corner k to k + 1), grouped by mesh
-    edge: (order [3F], group size [3F], group start [3F]) over the half-edges sorted by
-    their undirected vertex pair; flat half-edge h is face h // 3, corner h % 3."""
-    start, end = faces.reshape(-1), faces.roll(-1, dims=1).reshape(-1)
-    n = int(faces.max()) + 1 if faces.numel() else 1
-    key = torch.minimum(start, end) * n + torch.maximum(start, end)
-    key, order = torch.sort(key, stable=True)
-    _, inverse, counts = torch.unique_consecutive(key, return_inverse=True, return_counts=True)
-    first = torch.cumsum(counts, 0) - counts
-    return order, counts[inverse], first[inverse]
-
-
 def _twins(faces: Tensor) -> Tensor:
     """[3F] int64: the flat half-edge across each half-edge's mesh edge, -1 where the edge
     has not exactly two faces (a mesh boundary or a non-manifold edge)."""
-    order, size, first = _half_edges(faces)
-    position = torch.arange(len(order), device=faces.device) - first
-    twin = torch.full_like(order, -1)
-    pair = (size == 2) & (position == 0)
-    a, b = order[pair], order[torch.nonzero(pair).squeeze(1) + 1]
-    twin[a], twin[b] = b, a
-    return twin
+    return twin_half_edges(faces).reshape(-1)
 
 
 def _corner_uvs(faces: Tensor, uvs: Tensor, uv_faces: Tensor, twin: Tensor):

@@ -195,24 +195,19 @@ class ObjectState:
 
     @torch.no_grad()
     def result_maps(self, config: Config) -> tuple[torch.Tensor, torch.Tensor]:
-        """The maps a result carries, the normal map stored as (n + 1) / 2: an optimized map
-        blurred as ``render_maps`` blurs it (what the guidance saw), then filled
-        (``maps.TexelFill``: texels whose blur read an unseen texel from the trusted ones
-        around them, a bake margin that continues each island across its seams, the rest of
-        the atlas); the user's frozen maps as they are. Blurring first keeps every texel a
-        view sampled exactly as rendered (filling first would change them where the blur
-        reaches past the seen ones); the normal map is filled in its trained [-1,1] form
-        (the fill takes convex combinations, so the form does not matter beyond rounding)."""
-        albedo, normal_map = self.albedo.detach(), self.normal_map.detach()
-        blur = config.blur_kernel, config.blur_sigma
+        """The maps a result carries: ``render_maps`` (what the guidance saw), each optimized
+        map then filled (``maps.TexelFill``: texels whose blur read an unseen texel from the
+        trusted ones around them, a bake margin that continues each island across its seams,
+        the rest of the atlas); the user's frozen maps as they are. Blurring first keeps every
+        texel a view sampled exactly as rendered (filling first would change them where the
+        blur reaches past the seen ones)."""
+        albedo, normal_map = self.render_maps(config)
         reach = config.blur_kernel // 2
-        if self.albedo.requires_grad:
-            albedo = gaussian_blur(albedo, *blur)
+        if self.albedo_seen is not None:
             albedo = self.map_fill(albedo)(albedo, _erode(self.albedo_seen, reach))
-        if self.normal_map.requires_grad:
-            normal_map = gaussian_blur(normal_map, *blur)
+        if self.normal_seen is not None:
             normal_map = self.map_fill(normal_map)(normal_map, _erode(self.normal_seen, reach))
-        return albedo, (normal_map + 1.0) * 0.5
+        return albedo, normal_map
 
     def map_fill(self, tex: torch.Tensor) -> TexelFill:
         """The fill for maps of ``tex``'s size [H,W,C] on this object's rendered mesh, built on

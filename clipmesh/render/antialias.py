@@ -18,12 +18,11 @@ from .raster import Fragments, _screen, pixel_coordinates
 __all__ = ["antialias", "edge_neighbours"]
 
 
-def edge_neighbours(tris: torch.Tensor) -> torch.Tensor:
-    """[F,3] int64: the triangle across edge k (corner k to k+1) of each triangle, or -1 where
-    the edge is open or shared by more than two triangles (then it always counts as a
-    silhouette). Compute once per mesh and pass to :func:`antialias`."""
+def twin_half_edges(tris: torch.Tensor) -> torch.Tensor:
+    """[F,3] int64: the half-edge across edge k (corner k to k+1) of each triangle, as a flat
+    index ``3 f + k`` into the triangles' half-edges, or -1 where the edge is open or shared
+    by more than two triangles."""
     tris = tris.to(torch.int64)
-    n_faces = tris.shape[0]
     a, b = tris, tris.roll(-1, dims=1)
     n = int(tris.max()) + 1 if tris.numel() else 1
     key = (torch.minimum(a, b) * n + torch.maximum(a, b)).reshape(-1)
@@ -31,8 +30,15 @@ def edge_neighbours(tris: torch.Tensor) -> torch.Tensor:
     # For an edge with exactly two half-edges, the other one is (sum of both) - this one.
     half_edge = torch.arange(len(key), device=tris.device)
     total = torch.zeros_like(counts).scatter_add_(0, edge, half_edge)
-    other_face = torch.div(total[edge] - half_edge, 3, rounding_mode="floor")
-    return torch.where(counts[edge] == 2, other_face, -1).reshape(n_faces, 3)
+    return torch.where(counts[edge] == 2, total[edge] - half_edge, -1).reshape(tris.shape)
+
+
+def edge_neighbours(tris: torch.Tensor) -> torch.Tensor:
+    """[F,3] int64: the triangle across edge k (corner k to k+1) of each triangle, or -1 where
+    the edge is open or shared by more than two triangles (then it always counts as a
+    silhouette). Compute once per mesh and pass to :func:`antialias`."""
+    twin = twin_half_edges(tris)
+    return torch.where(twin >= 0, torch.div(twin, 3, rounding_mode="floor"), -1)
 
 
 def antialias(

@@ -119,10 +119,7 @@ def render(
 
     frames = faces = None
     if light_pos is not None:
-        if mesh.normal_map is not None:
-            frames = mikktspace(
-                mesh.positions, mesh.normals, tris, mesh.uvs, mesh.uv_faces, mesh.tangent_groups
-            )
+        frames = _frames(mesh, tris)
         faces = _Faces(mesh.positions, tris, cameras.eye.to(clip))
 
     # Shade each layer's fragments, then composite them on the nearest layer's pixel list
@@ -210,6 +207,15 @@ class _Faces:
         self.eye = eye
 
 
+def _frames(mesh: RenderMesh, tris: Tensor) -> TangentFrames | None:
+    """The MikkTSpace frames of a mesh with a normal map, else None."""
+    if mesh.normal_map is None:
+        return None
+    return mikktspace(
+        mesh.positions, mesh.normals, tris, mesh.uvs, mesh.uv_faces, mesh.tangent_groups
+    )
+
+
 def _mapped_normals(
     mesh: RenderMesh,
     frags: Fragments,
@@ -245,14 +251,9 @@ def shading_normals(
     clip = transform(mesh.positions, cameras.clip_matrix)
     tris = mesh.tris.to(device=clip.device, dtype=torch.int64)
     frags = depth_peel(clip, tris, resolution, 1)[0]
-    frames = None
-    if mesh.normal_map is not None:
-        frames = mikktspace(
-            mesh.positions, mesh.normals, tris, mesh.uvs, mesh.uv_faces, mesh.tangent_groups
-        )
     lookup = _TextureLookup(mesh, clip, tris, boundary, filter)
     uv = interpolate(mesh.uvs, frags, mesh.uv_faces)
-    normals = frags.scatter(_mapped_normals(mesh, frags, tris, frames, lookup, uv))
+    normals = frags.scatter(_mapped_normals(mesh, frags, tris, _frames(mesh, tris), lookup, uv))
     covered = frags.scatter(torch.ones_like(frags.depth)[:, None])[..., 0] > 0
     return normals, covered
 

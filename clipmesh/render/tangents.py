@@ -47,6 +47,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .shading import _dot, _normalize
+
 __all__ = ["TangentFrames", "TangentGroups", "mikktspace", "tangent_groups", "vertex_normals"]
 
 
@@ -76,9 +78,6 @@ class TangentGroups:
     contributes: Tensor
     lonely: Tensor
 
-    def to(self, device: torch.device | str) -> TangentGroups:
-        return TangentGroups(*(getattr(self, f).to(device) for f in self.__dataclass_fields__))
-
 
 @dataclass(frozen=True)
 class TangentFrames:
@@ -106,15 +105,6 @@ class TangentFrames:
         """[B?,G,4]: (tangent, sign), the glTF TANGENT layout; one attribute to interpolate."""
         sign = self.sign.expand(*self.tangent.shape[:-1], 1)
         return torch.cat([self.tangent, sign.to(self.tangent.dtype)], dim=-1)
-
-
-def _dot(a: Tensor, b: Tensor) -> Tensor:
-    return (a * b).sum(-1, keepdim=True)
-
-
-def _normalize(x: Tensor) -> Tensor:
-    # Zero vectors stay zero (the reference's NormalizeSafe), with a finite gradient.
-    return x * torch.rsqrt(_dot(x, x).clamp_min(torch.finfo(x.dtype).tiny ** 0.5))
 
 
 def _corner_angles(corners: Tensor, normal: Tensor | None = None) -> Tensor:
