@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .geometry import MeshError, icosphere, uv_sphere, validate_mesh
+from .targets import Target, check_targets
 
 __all__ = [
     "MAX_LEVEL",
@@ -59,6 +60,9 @@ class SceneObject:
         trainable: subset of ``TRAINABLE``; empty = frozen context.
         prompt: an optional prompt of its own (it also gets views framed on it).
         level: limit-surface level of this object, or None for the configured one.
+        images: reference images of its own (``Target`` images), pulled toward on its framed
+            views beside its prompt.
+        negatives: texts or images its framed views are pushed away from.
     """
 
     name: str
@@ -72,6 +76,8 @@ class SceneObject:
     trainable: frozenset[str] = TRAINABLE
     prompt: str | None = None
     level: int | None = None
+    images: list[Target] = field(default_factory=list)
+    negatives: list[Target] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         """Every check of one object, on whichever side builds it: Blender (where the user
@@ -120,6 +126,8 @@ class SceneObject:
             )
         if self.prompt is not None and not isinstance(self.prompt, str):
             raise ValueError("its prompt must be a string or None")
+        self.images, self.negatives = list(self.images), list(self.negatives)
+        check_targets(self.images, self.negatives)
 
     def _validate_uvs(self) -> None:
         self.uvs = np.asarray(self.uvs, dtype=np.float64)
@@ -139,6 +147,11 @@ class SceneObject:
     def frozen(self) -> bool:
         return not self.trainable
 
+    @property
+    def has_own_targets(self) -> bool:
+        """Whether it has a prompt, images or negatives of its own (and so framed views)."""
+        return bool(self.prompt or self.images or self.negatives)
+
     def world_vertices(self) -> np.ndarray:
         """[n,3] control vertices in world coordinates."""
         return self.vertices @ self.transform[:3, :3].T + self.transform[:3, 3]
@@ -146,16 +159,28 @@ class SceneObject:
 
 @dataclass
 class Scene:
-    """The objects and the prompt that scores the whole scene."""
+    """The objects and what scores the whole scene: the prompt, reference images (pulled
+    toward, each with its weight beside the prompt's 1) and negatives (texts or images pushed
+    away from). A prompt or an image is needed; the prompt may be empty when an image is
+    given."""
 
     objects: list[SceneObject]
     prompt: str
+    images: list[Target] = field(default_factory=list)
+    negatives: list[Target] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if not self.objects:
             raise ValueError("the scene has no objects")
-        if not self.prompt or not self.prompt.strip():
-            raise ValueError("the prompt is empty")
+        if not isinstance(self.prompt, str):
+            raise ValueError("the prompt must be a string")
+        self.images, self.negatives = list(self.images), list(self.negatives)
+        try:
+            check_targets(self.images, self.negatives)
+        except ValueError as error:
+            raise ValueError(f"the scene: {error}") from None
+        if not self.prompt.strip() and not self.images:
+            raise ValueError("the prompt is empty (give a prompt or a reference image)")
         names = [o.name for o in self.objects]
         if len(set(names)) != len(names):
             raise ValueError(f"object names must be unique, got {names}")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import bpy
 from bpy.props import (
     BoolProperty,
+    CollectionProperty,
     EnumProperty,
     FloatProperty,
     FloatVectorProperty,
@@ -19,6 +20,7 @@ from bpy.props import (
 )
 
 from ..clipmesh.optim.config import PRESETS, Config
+from ..clipmesh.targets import MAX_TARGETS
 
 # The engine's presets (clipmesh/optim/config.py); choosing one fills in the schedule fields,
 # the camera framing and the CLIP model.
@@ -78,11 +80,76 @@ ROLE_ITEMS = [
 ]
 
 
-class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
-    """The run: prompt, schedule, cameras, model, prior, device, viewport updates, and how the
-    result's alpha is drawn."""
+# A target's weight: above 0 (the engine refuses 0: a target that does nothing is a row to
+# remove), 1 as strong as the prompt; beyond a few, one target drowns out the rest.
+_WEIGHT = {"default": 1.0, "min": 0.01, "soft_min": 0.1, "soft_max": 5.0, "step": 10}
 
-    prompt: StringProperty(name="Prompt", description="What to generate", default="")
+
+class CLIPMESH_PG_image_target(bpy.types.PropertyGroup):
+    """One reference image row: an image datablock, its weight, and which way it pulls."""
+
+    image: PointerProperty(
+        type=bpy.types.Image,
+        name="Image",
+        description="A reference image (a file, a painted or generated image, or the Render "
+        "Result); a row with no image is skipped",
+    )
+    weight: FloatProperty(
+        name="Weight",
+        description="Its pull beside the prompt's 1 (or its push, when negative)",
+        **_WEIGHT,
+    )
+    negative: BoolProperty(
+        name="Negative",
+        description="Push the result away from this image instead of toward it",
+        default=False,
+    )
+
+
+class CLIPMESH_PG_text_negative(bpy.types.PropertyGroup):
+    """A further negative prompt beside the Negative Prompt field (the headless script's
+    repeated --negative land here)."""
+
+    text: StringProperty(name="Negative Prompt", description="What to push away from")
+    weight: FloatProperty(name="Weight", description="How strongly to push away", **_WEIGHT)
+
+
+class _Guidance:
+    """Reference images and negatives, shared by the scene's settings and each object's: the
+    scene's score every view, an object's only the views framed on it."""
+
+    negative_prompt: StringProperty(
+        name="Negative Prompt",
+        description="What the result should not look like, e.g. 'blurry, low detail' (optional)",
+        default="",
+    )
+    negative_weight: FloatProperty(
+        name="Negative Weight",
+        description="How strongly to push away from the negative prompt",
+        **_WEIGHT,
+    )
+    negative_prompts: CollectionProperty(
+        type=CLIPMESH_PG_text_negative,
+        name="More Negative Prompts",
+        description=f"Further negative prompts (with the negative images, at most "
+        f"{MAX_TARGETS} negatives)",
+    )
+    image_targets: CollectionProperty(
+        type=CLIPMESH_PG_image_target,
+        name="Reference Images",
+        description=f"Images to pull toward, or away from (at most {MAX_TARGETS} of each)",
+    )
+
+
+class CLIPMESH_PG_settings(_Guidance, bpy.types.PropertyGroup):
+    """The run: prompt, reference images and negatives, schedule, cameras, model, prior,
+    device, viewport updates, and how the result's alpha is drawn."""
+
+    prompt: StringProperty(
+        name="Prompt",
+        description="What to generate (may be empty when a reference image is given)",
+        default="",
+    )
     preset: EnumProperty(
         name="Preset",
         description="Fills in the schedule, the cameras and the CLIP model; also sets what "
@@ -154,8 +221,9 @@ class CLIPMESH_PG_settings(bpy.types.PropertyGroup):
     )
 
 
-class CLIPMESH_PG_object(bpy.types.PropertyGroup):
-    """One object's part in a run, and what a run left on it."""
+class CLIPMESH_PG_object(_Guidance, bpy.types.PropertyGroup):
+    """One object's part in a run (with its own prompt, images and negatives, scored on the
+    views framed on it), and what a run left on it."""
 
     role: EnumProperty(name="Role", items=ROLE_ITEMS, default="OPTIMIZE")
     train_shape: BoolProperty(name="Shape", description="Optimize the vertices", default=True)
@@ -175,7 +243,13 @@ class CLIPMESH_PG_object(bpy.types.PropertyGroup):
     original_mesh: PointerProperty(type=bpy.types.Mesh, name="Original Mesh")
 
 
-classes = (CLIPMESH_PG_settings, CLIPMESH_PG_object)
+# Row groups first: a CollectionProperty's type must be registered before its owner.
+classes = (
+    CLIPMESH_PG_image_target,
+    CLIPMESH_PG_text_negative,
+    CLIPMESH_PG_settings,
+    CLIPMESH_PG_object,
+)
 
 
 def attach() -> None:

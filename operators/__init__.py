@@ -1,13 +1,13 @@
 """The bpy operators of CLIP-Mesh (imports bpy, never torch).
 
-Generate, stop, restore the original mesh, install the engine's dependencies, and the like. The
-operators drive the worker session in ``clipmesh_addon``; the heavy work runs in the worker
-process.
+Generate, stop, restore the original mesh, add and remove reference images and negatives,
+install the engine's dependencies, and the like. The operators drive the worker session in
+``clipmesh_addon``; the heavy work runs in the worker process.
 """
 
 from ..clipmesh_addon.install_job import cancel_install
 from ..clipmesh_addon.registration import register_classes, unregister_classes
-from . import generate
+from . import generate, targets
 from .add_template import CLIPMESH_OT_add_template
 from .check_worker import CLIPMESH_OT_check_worker
 from .install_dependencies import CLIPMESH_OT_install_dependencies
@@ -18,6 +18,7 @@ classes = (
     CLIPMESH_OT_check_worker,
     CLIPMESH_OT_install_dependencies,
     *generate.classes,
+    *targets.classes,
 )
 
 

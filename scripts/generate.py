@@ -3,14 +3,18 @@
     blender --background scene.blend --python scripts/generate.py -- \\
         --prompt "a wooden chair" --objects Chair --frozen Floor --out result.blend \\
         [--preset draft] [--distance 5 12] [--fov 30 90] [--glb result.glb] [--preview result.png]
-        [--alpha auto|blend]
+        [--alpha auto|blend] [--image ref.png[:WEIGHT]] [--negative "blurry"[:WEIGHT]]
+        [--negative-image bad.png[:WEIGHT]]
 
 or the same with plain Python and the bpy module (``--scene`` opens the .blend)::
 
     python scripts/generate.py --scene scene.blend --prompt "a wooden chair" --out result.blend
 
 Without ``--objects`` the paper's template sphere is added at the origin and optimized; without
-a .blend, the scene starts empty. The run is the same session the panel drives
+a .blend, the scene starts empty. The scene's prompt, reference images and negatives are the
+command line's (``--prompt`` may be left out when an ``--image`` is given; ``--image``,
+``--negative`` and ``--negative-image`` repeat, each with an optional ``:WEIGHT``); the objects'
+own come from the .blend. The run is the same session the panel drives
 (``clipmesh_addon.session``), pumped in a loop since timers do not fire in background mode.
 Exit codes: 0 done (or stopped), 1 the run failed, 2 bad arguments or objects.
 """
@@ -41,7 +45,28 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
         prog="generate.py", description="Generate textured meshes from a prompt, headless."
     )
-    parser.add_argument("--prompt", required=True, help="what to make")
+    parser.add_argument("--prompt", help="what to make (optional with an --image)")
+    parse_weighted = _engine_module("targets").parse_weighted
+
+    def weighted(what: str):
+        def parse(spec: str) -> tuple[str, float]:
+            try:
+                return parse_weighted(spec, what)
+            except ValueError as error:
+                raise argparse.ArgumentTypeError(str(error)) from None
+
+        return parse
+
+    guidance = (
+        ("--image", "PATH[:WEIGHT]", "image", "a reference image to pull toward (repeatable)"),
+        ("--negative", "TEXT[:WEIGHT]", "negative", "a text to push away from (repeatable)"),
+        ("--negative-image", "PATH[:WEIGHT]", "image", "an image to push away from (repeatable)"),
+    )
+    for flag, metavar, what, help_text in guidance:
+        help_text += "; WEIGHT (default 1) beside the prompt's 1"
+        parser.add_argument(
+            flag, action="append", default=[], type=weighted(what), metavar=metavar, help=help_text
+        )
     parser.add_argument("--scene", type=Path, help="a .blend to open first (plain Python)")
     parser.add_argument("--objects", nargs="*", default=[], help="objects to optimize")
     parser.add_argument("--frozen", nargs="*", default=[], help="objects that give context")
@@ -72,7 +97,10 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
         "ended (default: the preferences', 60)",
     )
     # Blender passes the script's own arguments after "--"; plain Python passes them directly.
-    return parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])
+    args = parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])
+    if not (args.prompt or "").strip() and not args.image:
+        parser.error("give a --prompt, an --image, or both")
+    return args
 
 
 def _enabled_extension():
@@ -120,8 +148,9 @@ def load_extension():
 
 
 def configure(settings, args: argparse.Namespace, config) -> None:
-    """Copy the arguments onto the scene's settings (what the panel would show)."""
-    settings.prompt = args.prompt
+    """Copy the arguments onto the scene's settings (what the panel would show); the images
+    and negatives are ``set_guidance``'s."""
+    settings.prompt = args.prompt or ""
     settings.preset = args.preset  # fills in the schedule, cameras and model
     for name in ("iterations", "batch", "render_res", "texture_res", "seed", "update_every"):
         if getattr(args, name) is not None:
@@ -140,6 +169,54 @@ def configure(settings, args: argparse.Namespace, config) -> None:
     if args.prior:
         settings.use_prior = True
         settings.prior_checkpoint = str(args.prior.resolve())
+
+
+def load_image(path: str, flag: str):
+    """The image datablock of the file at ``path`` (an image already loaded from it is reused).
+
+    Raises:
+        ValueError: naming the flag and the file, when it is missing or no image Blender reads.
+    """
+    file = Path(path).expanduser()
+    if not file.is_file():
+        raise ValueError(f"{flag} {path!r}: no such file")
+    try:
+        image = bpy.data.images.load(str(file.resolve()), check_existing=True)
+    except RuntimeError as error:
+        raise ValueError(f"{flag} {path!r}: cannot be read ({error})") from None
+    if len(image.pixels) == 0:  # loaded lazily: a file of another kind has no pixels
+        bpy.data.images.remove(image)
+        raise ValueError(f"{flag} {path!r}: not an image Blender can read")
+    return image
+
+
+def set_guidance(settings, args: argparse.Namespace) -> None:
+    """The command line's reference images and negatives as the scene's rows, in place of the
+    .blend's (what the panel would show): the first --negative in the Negative Prompt field,
+    the others as further negative prompts; the images loaded with Blender's own reader.
+
+    Raises:
+        ValueError: naming the flag, for an image file that is missing or unreadable, or a
+            weight below what the panel's weight field holds.
+    """
+    lowest = settings.bl_rna.properties["negative_weight"].hard_min
+    for flag, specs in (("--image", args.image), ("--negative", args.negative),
+                        ("--negative-image", args.negative_image)):  # fmt: skip
+        for value, weight in specs:
+            if weight < lowest:
+                raise ValueError(f"{flag} {value!r}: the weight {weight:g} is below {lowest:g}")
+    images = [(load_image(p, "--image"), w, False) for p, w in args.image]
+    images += [(load_image(p, "--negative-image"), w, True) for p, w in args.negative_image]
+    settings.image_targets.clear()
+    for image, weight, negative in images:
+        row = settings.image_targets.add()
+        row.image, row.weight, row.negative = image, weight, negative
+    texts = list(args.negative)
+    settings.negative_prompt, settings.negative_weight = texts.pop(0) if texts else ("", 1.0)
+    settings.negative_prompts.clear()
+    for text, weight in texts:
+        row = settings.negative_prompts.add()
+        row.text, row.weight = text, weight
 
 
 def pick_objects(args: argparse.Namespace) -> list:
@@ -212,8 +289,9 @@ def run(args: argparse.Namespace, extension) -> int:
     worker_env = extension.clipmesh_addon.worker_env
     configure(bpy.context.scene.clipmesh, args, extension.clipmesh.optim.config)
     try:
+        set_guidance(bpy.context.scene.clipmesh, args)
         objects = pick_objects(args)
-    except LookupError as error:
+    except (LookupError, ValueError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     preferences = extension.clipmesh_addon.preferences.get_preferences(bpy.context)

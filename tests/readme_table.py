@@ -28,6 +28,7 @@ BLENDER = "tests/blender/test_blender_readme_failures.py"
 #: A row added to the README without a trigger fails both modules' coverage test.
 TRIGGERED_IN = {
     "Cannot start: object 'Name': ... non-manifold ...": BLENDER,
+    "Cannot start: the scene: image 'Name' has no pixels: its file '...' is missing": BLENDER,
     "the worker's Python ... cannot import 'torch'": ENGINE,
     "NVIDIA driver 470.82.01 is older than the 525.60.13 that torch's CUDA 12.6 build needs: "
     "installing the CPU build": BLENDER,

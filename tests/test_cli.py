@@ -267,3 +267,74 @@ def test_generate_offline_never_downloads(tmp_path, monkeypatch, caplog):
     (error,) = [r.getMessage() for r in caplog.records if r.levelno >= logging.ERROR]
     assert "Cannot load CLIP model 'ViT-B-32'" in error
     assert "(HF_HUB_OFFLINE=1 is set)" in error
+
+
+def _tiny_clip_flag(tmp_path: Path) -> str:
+    """--clip's value for the tiny model saved as a local weights file."""
+    from safetensors.torch import save_file
+    from tiny_clip import TINY_MODEL_NAME, make_tiny_clip
+
+    model, _ = make_tiny_clip(seed=0)
+    weights = tmp_path / "tiny.safetensors"
+    if not weights.exists():
+        save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(weights))
+    return f"{TINY_MODEL_NAME}:{weights}"
+
+
+def test_generate_takes_reference_images_and_negatives_and_resumes_with_them(tmp_path, caplog):
+    """An image alone (no --prompt), a text and an image negative with weights: the run logs
+    what its views are scored against, run.json keeps the targets (absolute paths, weights
+    written out), and --resume reads them back into the same scene."""
+    from small_runs import small_run_flags
+
+    from clipmesh.__main__ import main
+
+    caplog.set_level(logging.INFO)
+    grey16 = (np.arange(24 * 32).reshape(24, 32) * 80).astype(np.uint16)
+    Image.fromarray(grey16).save(tmp_path / "concept.png")  # a 16-bit grey reference
+    rgba = np.zeros((8, 8, 4), np.uint8)
+    rgba[..., 0], rgba[..., 3] = 255, 128
+    Image.fromarray(rgba).save(tmp_path / "avoid:2.png")  # a name that ends like a weight
+    out = tmp_path / "run"
+    args = ["generate", "--image", str(tmp_path / "concept.png") + ":0.5", "--negative",
+            "blurry:2", "--negative-image", str(tmp_path / "avoid:2.png") + ":1.5",
+            "--out", str(out), "--clip", _tiny_clip_flag(tmp_path),
+            *small_run_flags(checkpoint_every=2)]  # fmt: skip
+    assert main(args) == 0
+    assert (out / "sphere.glb").is_file() and (out / "preview.png").is_file()
+    saved = json.loads((out / "run.json").read_text())
+    assert saved["prompt"] == ""
+    assert saved["targets"] == {
+        "images": [f"{tmp_path / 'concept.png'}:0.5"],
+        "negatives": ["blurry:2.0"],
+        "negative_images": [f"{tmp_path / 'avoid:2.png'}:1.5"],
+    }
+    described = "toward image concept.png (32x24) x0.5; away from 'blurry' x2, image avoid:2.png"
+    assert any(described in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    assert main(["generate", "--resume", str(out)]) == 0
+    assert any(described in r.getMessage() for r in caplog.records)
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--image", "missing.png"], f"reference image '{ROOT / 'missing.png'}' does not exist"),
+        (["--image", "tests/data/cube.obj"], f"cannot read '{CUBE}' as an image"),
+        (["--prompt", "a", "--negative", "red:nan"], "the weight 'nan' is not a finite number"),
+        (["--prompt", "a", "--negative", "red:0"], "the weight '0' is not a finite number"),
+        (["--prompt", "a", "--image", "x.png:-1"], "the weight '-1' is not a finite number"),
+        (["--prompt", "a", "--negative", ":2"], "--negative ':2' is empty"),
+        ([], "--prompt (or --image) and --out are needed"),
+    ],
+)
+def test_a_bad_image_or_weight_stops_before_anything_is_written(
+    tmp_path, caplog, monkeypatch, flags, message
+):
+    from clipmesh.__main__ import main
+
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "never"
+    assert main(["generate", *flags, "--out", str(out)]) == 2
+    assert any(message in r.getMessage() for r in caplog.records), caplog.text
+    assert not out.exists()

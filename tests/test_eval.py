@@ -1,5 +1,7 @@
 """``python -m clipmesh.eval``: work units and shards, resumable runs, the ablation rows, the
-R-precision metric against hand computations, and ``score`` end to end with tiny models."""
+R-precision metric against hand computations, and ``score`` end to end with tiny models; runs
+from reference images (``run --images``) and their image R-precision, against hand
+computations and against the shipped primitives themselves."""
 
 import json
 import logging
@@ -13,8 +15,17 @@ import clipmesh.optim.loop as loop
 from clipmesh.eval.__main__ import main
 from clipmesh.eval.captions import read_captions
 from clipmesh.eval.paper import ABLATION_ROWS
+from clipmesh.eval.references import REFERENCE_FILE, REFERENCES_FILE, read_references
 from clipmesh.eval.run import MARKER, parse_shard, row_configs, shard, work_units
-from clipmesh.eval.score import own_caption_credit, own_caption_rank, r_precision
+from clipmesh.eval.score import (
+    format_tables,
+    own_caption_credit,
+    own_caption_rank,
+    r_precision,
+    rank_renders,
+)
+from clipmesh.io.export import to_uint8, write_png
+from clipmesh.io.images import read_image
 from clipmesh.optim.config import preset
 
 CAPTIONS = ["a red cube.", "a blue cylinder.", "a yellow cone."]
@@ -303,3 +314,247 @@ def test_paper_figures_sit_beside_ours():
     }
     assert _paper_figure(None, ["local-dir:/x"], "ViT-B-32:openai") is None
     assert _paper_figure(None, ["ViT-B-32:openai"], "local-dir:/x") is None
+
+
+# --------------------------------------------------------------------------------------------
+# Reference images: run --images, and the image R-precision.
+
+#: The reference primitives: distinct colours, so that one view tells them apart.
+PRIMITIVES = [("cube", "red"), ("sphere", "blue"), ("cone", "yellow"), ("torus", "green")]
+
+
+@pytest.fixture(scope="module")
+def reference_images(tmp_path_factory):
+    """A folder of 3 primitive images (64^2) and a list naming them: two with a caption, one
+    with weight 2 and none."""
+    from clipmesh.eval.judges import primitive_image
+
+    folder = tmp_path_factory.mktemp("references")
+    images = folder / "images"
+    images.mkdir()
+    for shape, colour in PRIMITIVES[:3]:
+        write_png(images / f"{colour}_{shape}.png", primitive_image(shape, colour, res=64))
+    listing = folder / "list.txt"
+    listing.write_text(
+        "# reference images\n"
+        "images/red_cube.png\ta red cube.\n"
+        "images/blue_sphere.png:2\n"
+        "\n"
+        "images/yellow_cone.png\ta yellow cone.\n"
+    )
+    return listing
+
+
+@pytest.fixture(scope="module")
+def image_run(models, reference_images, tmp_path_factory):
+    """One shape per reference image of the list, generated with the first tiny model."""
+    out = tmp_path_factory.mktemp("image-run")
+    args = ["run", "--images", str(reference_images), "--out", str(out), "--clip", models[0]]
+    assert main([*args, "--per-caption", "1", *TINY, "--no-preview"]) == 0
+    return out
+
+
+def test_rank_renders_on_hand_made_embeddings_with_ties():
+    candidates = np.eye(3)  # three reference images
+    shape_a = np.array([[1, 0, 0], [1, 1, 2], [1, 1, 0]])  # own 0: first, beaten, tied 2-way
+    shape_b = np.array([[0, 1, 0], [0, 0, 0], [0, 2, 2]])  # own 1: first, tied 3-way, 2-way
+    value, credit, ranks = rank_renders([shape_a, shape_b], candidates, [0, 1])
+    assert credit == pytest.approx([(1 + 0 + 1 / 2) / 3, (1 + 1 / 3 + 1 / 2) / 3])
+    assert value == pytest.approx((1 + 0 + 1 / 2 + 1 + 1 / 3 + 1 / 2) / 6)
+    assert ranks.tolist() == [[1, 2, 1], [1, 1, 1]]
+    # The same rule as the text R-precision, whatever the candidates' order.
+    order = [2, 0, 1]
+    again, _, _ = rank_renders(
+        [shape_a, shape_b], candidates[order], [order.index(0), order.index(1)]
+    )
+    assert again == pytest.approx(value)
+
+
+def test_image_run_records_its_references(image_run, reference_images):
+    folders = sorted(p.parent for p in image_run.rglob(MARKER))
+    assert [f.relative_to(image_run).as_posix() for f in folders] == [
+        "000-red_cube/0",
+        "001-blue_sphere/0",
+        "002-yellow_cone/0",
+    ]
+    assert (image_run / "captions.txt").read_text().splitlines() == [
+        "a red cube.",
+        "a yellow cone.",
+    ]
+    manifest = json.loads((image_run / REFERENCES_FILE).read_text())["images"]
+    assert [e["weight"] for e in manifest] == [1.0, 2.0, 1.0]
+    assert [e["caption"] for e in manifest] == ["a red cube.", "", "a yellow cone."]
+    for folder, entry in zip(folders, manifest, strict=True):
+        marker = json.loads((folder / MARKER).read_text())
+        assert marker["caption"] == entry["caption"]
+        assert marker["reference"]["file"] == REFERENCE_FILE
+        assert marker["reference"]["weight"] == entry["weight"]
+        assert marker["reference"]["sha256"] == entry["sha256"]
+        assert json.loads((folder / "unit.json").read_text())["reference"] == marker["reference"]
+        # The copy is the prepared image itself: scoring needs no original path.
+        source = to_uint8(read_image(entry["source"]))
+        assert np.array_equal(to_uint8(read_image(folder / REFERENCE_FILE)), source)
+        assert np.array_equal(to_uint8(read_image(image_run / entry["file"])), source)
+        assert (folder / "sphere.obj").is_file() and not (folder / "checkpoint.pt").exists()
+
+
+def test_image_run_guides_with_the_image_and_resumes(
+    models, reference_images, tmp_path, monkeypatch
+):
+    seen = []
+    real = loop.generate
+
+    def recording(scene, config, **kwargs):
+        seen.append((scene.prompt, [(t.image, t.weight) for t in scene.images]))
+        return real(scene, config, **kwargs)
+
+    monkeypatch.setattr(loop, "generate", recording)
+    folder = reference_images.parent / "images"
+    args = ["run", "--images", str(folder), "--out", str(tmp_path), "--clip", models[0]]
+    args += ["--per-caption", "1", *TINY, "--no-preview"]
+    assert main(args) == 0
+    names = ["blue_sphere", "red_cube", "yellow_cone"]  # a folder: by file name
+    assert [prompt for prompt, _ in seen] == ["", "", ""], "no captions: empty prompts"
+    for (_, targets), name in zip(seen, names, strict=True):
+        ((image, weight),) = targets
+        assert weight == 1.0
+        assert np.array_equal(to_uint8(image), to_uint8(read_image(folder / f"{name}.png")))
+    assert not (tmp_path / "captions.txt").exists()
+    seen.clear()
+    assert main(args) == 0 and seen == [], "finished units are skipped"
+    # Another image list into the same folder is refused, as another caption file is.
+    one = ["run", "--images", str(folder / "red_cube.png"), "--out", str(tmp_path)]
+    assert main([*one, "--clip", models[0], *TINY]) == 2
+
+
+def test_bad_reference_images_are_messages_with_exit_code_2(tmp_path, models, caplog):
+    from clipmesh.eval.judges import primitive_image
+
+    image = primitive_image("cube", "red", res=32)
+    write_png(tmp_path / "a.png", image)
+    write_png(tmp_path / "b.png", image)  # the same picture under another name
+    (tmp_path / "garbage.png").write_text("not an image")
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "list.txt").write_text("a.png\nmissing.png\tsomething\n")
+    cases = {
+        str(tmp_path / "missing.png"): "does not exist",
+        str(tmp_path / "garbage.png"): "cannot read",
+        str(tmp_path / "empty"): "no image files",
+        str(tmp_path / "list.txt"): "list.txt:2",
+        str(tmp_path / "a.png") + ":0": "finite number above 0",
+    }
+    for spec, message in cases.items():
+        caplog.clear()
+        out = tmp_path / "out"
+        argv = ["run", "--images", spec, "--out", str(out), "--clip", models[0], *TINY]
+        with caplog.at_level(logging.ERROR):
+            assert main(argv) == 2, spec
+        assert message in caplog.text and "Traceback" not in caplog.text, spec
+        assert not out.exists(), "nothing written for bad input"
+    with pytest.raises(ValueError, match="same image"):
+        read_references([str(tmp_path / "a.png"), str(tmp_path / "b.png")])
+
+
+def test_score_ranks_image_targets_beside_the_captions(image_run, models, capsys):
+    args = ["score", str(image_run), "--clip", models[0], "--clip", models[1]]
+    assert main([*args, "--res", "32", "--azimuths", "2", "--device", "cpu"]) == 0
+    scores = json.loads((image_run / "scores.json").read_text())
+    assert scores["references"] == 3 and scores["captions"] == 2
+    (row,) = scores["rows"]
+    assert row["shapes"] == row["image_shapes"] == 3 and row["text_shapes"] == 2
+    assert row["renders"] == 6
+    for model in models:
+        value = row["image_r_precision"][model]
+        assert 0.0 <= value <= 1.0
+        # A proper fraction: each render's credit is 0, 1, 1/2 or 1/3 (3 candidates).
+        assert value * 6 * 6 == pytest.approx(round(value * 6 * 6))
+        assert value == pytest.approx(np.mean([d["image_credit"][model] for d in row["details"]]))
+        for detail in row["details"]:
+            assert all(1 <= rank <= 3 for rank in detail["image_rank"][model])
+            assert detail["reference"].startswith("references/")
+        assert 0.0 <= row["r_precision"][model] <= 1.0
+        assert row["paper"][model] is None, "the paper's figures are for text-to-shape"
+    captioned = [d for d in row["details"] if d["caption"]]
+    assert len(captioned) == 2 and all("credit" in d for d in captioned)
+    assert not any("credit" in d for d in row["details"] if not d["caption"])
+    printed = capsys.readouterr().out
+    assert "image R-precision" in printed and "3 reference images" in printed
+    for model in models:
+        assert f"{100 * row['image_r_precision'][model]:.1f}" in printed
+
+
+def _primitive_shapes(root, references):
+    """Finished-shape folders whose meshes ARE the primitives in their colours, each with
+    ``references[i]`` as its reference image (as ``run --images`` writes them)."""
+    import torch
+
+    from clipmesh.guidance.shipped import COLOURS, SHAPES
+    from clipmesh.io.export import write_objects
+    from clipmesh.optim.loop import ObjectResult
+    from clipmesh.render.tangents import vertex_normals
+    from clipmesh.scene import plain_color
+
+    for i, (shape, colour) in enumerate(PRIMITIVES):
+        folder = root / f"{i:03d}-{colour}_{shape}" / "0"
+        folder.mkdir(parents=True)
+        mesh = SHAPES[shape]()
+        rgba = np.array([*COLOURS[colour], 1.0])
+        albedo, uvs, uv_faces = plain_color(rgba, len(mesh.faces), None, None)
+        normals = vertex_normals(torch.as_tensor(mesh.vertices), torch.as_tensor(mesh.faces))
+        flat = np.tile([0.5, 0.5, 1.0], (4, 4, 1))
+        result = ObjectResult(
+            shape, mesh.vertices, normals.numpy(), mesh.faces, uvs, uv_faces, mesh.vertices,
+            albedo, flat,
+        )  # fmt: skip
+        write_objects(folder, [result])
+        write_png(folder / REFERENCE_FILE, references[i])
+        low, high = mesh.vertices.min(0), mesh.vertices.max(0)
+        centre = (low + high) / 2
+        marker = {
+            "caption": "",
+            "row": None,
+            "objects": [shape],
+            "centre": centre.tolist(),
+            "radius": float(np.linalg.norm(mesh.vertices - centre, axis=1).max()),
+            "config": {"clip_models": [["offline-shapes", None]]},
+            "reference": {"file": REFERENCE_FILE},
+        }
+        (folder / MARKER).write_text(json.dumps(marker))
+
+
+def test_the_primitives_themselves_rank_their_own_images_first(tmp_path):
+    """An independent reference: shapes that are exactly the pictured primitives score 1.0
+    under the shipped evaluation model, at every held-out azimuth (the pictures show one);
+    the same shapes with their pictures shuffled score far less."""
+    from clipmesh.eval.judges import JUDGE_DISTANCE, JUDGE_MODEL, primitive_image
+    from clipmesh.eval.score import score
+
+    pictures = [primitive_image(shape, colour, res=64) for shape, colour in PRIMITIVES]
+    _primitive_shapes(tmp_path / "own", pictures)
+    _primitive_shapes(tmp_path / "shuffled", pictures[1:] + pictures[:1])
+    settings = dict(resolution=64, distance=JUDGE_DISTANCE, azimuths=8, device="cpu")
+    own = score(tmp_path / "own", [JUDGE_MODEL], **settings)
+    (row,) = own["rows"]
+    assert own["references"] == len(PRIMITIVES) and own["captions"] == 0
+    assert row["r_precision"] is None and row["text_shapes"] == 0
+    assert row["image_r_precision"][JUDGE_MODEL] == 1.0
+    shuffled = score(tmp_path / "shuffled", [JUDGE_MODEL], **settings)
+    assert shuffled["rows"][0]["image_r_precision"][JUDGE_MODEL] < 0.5
+    table = format_tables(own)
+    assert "4 reference images" in table and "100.0" in table
+
+
+def test_ablation_tables_show_image_columns_only_where_there_are_images():
+    views = {"elevation_deg": 45.0, "azimuths_deg": [0.0]}
+    text_row = {"row": "baseline", "label": "Baseline method", "generation": ["m"], "shapes": 2,
+                "r_precision": {"m": 0.5}, "paper": {"m": None}}  # fmt: skip
+    scores = {"captions": 2, "views": views, "models": ["m"], "rows": [text_row]}
+    assert "image" not in format_tables(scores)
+    image_row = {**text_row, "row": "background", "label": "+ Background",
+                 "r_precision": None, "image_r_precision": {"m": 0.25}}  # fmt: skip
+    scores.update(rows=[text_row, image_row], references=4)
+    table = format_tables(scores)
+    assert "image m" in table and "25.0" in table and "2 candidate captions and 4" in table
+    lines = table.splitlines()
+    assert lines[-2].split()[-1] == "-", "a row without images shows no image score"
+    assert lines[-1].split()[-4:] == ["-", "/", "-", "25.0"], "no text score, no paper figure"

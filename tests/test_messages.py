@@ -14,6 +14,7 @@ import pytest
 
 from clipmesh.protocol import Message, ProtocolError, encode, read_message
 from clipmesh.scene import SceneObject
+from clipmesh.targets import MAX_IMAGE_SIDE, MAX_TARGETS, Target
 from clipmesh.worker.messages import (
     MAX_ITERATIONS,
     MAX_MAP_SIDE,
@@ -132,7 +133,15 @@ def test_bad_streaming_is_a_protocol_error(streaming):
 
 #: The JSON values the fuzzer substitutes too (tests/test_protocol_fuzz.py).
 OTHER_TYPES = [None, True, -1, 2**70, 1e308, "x", [], {}, [[[]]]]
-TOP_LEVEL = {"prompt": str, "preset": str, "config": dict, "streaming": dict, "objects": list}
+TOP_LEVEL = {
+    "prompt": str,
+    "preset": str,
+    "config": dict,
+    "streaming": dict,
+    "objects": list,
+    "images": list,
+    "negatives": list,
+}
 
 
 @pytest.mark.parametrize(
@@ -171,6 +180,130 @@ def test_an_object_its_own_checks_refuse_is_a_value_error_naming_it():
     arrays["0.vertices"] = TETRA_VERTICES * np.array([1.0, np.nan, 1.0])
     with pytest.raises(ValueError, match=r"^object 'A': vertex 0 has a non-finite"):
         decode_start(wire("start", fields, arrays))
+
+
+# --------------------------------------------------------------------------------------------
+# start: reference images and negatives (issue 17)
+
+
+def picture(h: int, w: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).random((h, w, 3)).astype(np.float32)
+
+
+def targets_request() -> StartRequest:
+    """Images and negatives on the scene and on object A, none on B."""
+    a = tetra(
+        "A",
+        images=[Target(image=picture(3, 5, 1), weight=0.5, label="a.png")],
+        negatives=[Target(text="blurry", weight=2.0), Target(image=picture(2, 2, 2))],
+    )
+    return StartRequest(
+        "",
+        [a, tetra("B", trainable=())],
+        images=[Target(image=picture(4, 1, 3), label="scene.png"), Target(image=picture(1, 1, 4))],
+        negatives=[Target(text="red")],
+    )
+
+
+def test_images_and_negatives_arrive_as_sent_in_one_pixels_array():
+    sent = targets_request()
+    fields, arrays = encode_start(sent)
+    assert [name for name in arrays if "pixels" in name] == ["pixels"]
+    assert arrays["pixels"].shape == (15 + 4 + 1 + 4, 3)
+    got = decode_start(wire("start", fields, arrays))
+    pairs = [(sent.images, got.images), (sent.negatives, got.negatives)]
+    for before, after in zip(sent.objects, got.objects, strict=True):
+        pairs += [(before.images, after.images), (before.negatives, after.negatives)]
+    for before, after in pairs:
+        assert len(before) == len(after)
+        for b, a in zip(before, after, strict=True):
+            assert (a.text, a.weight, a.label) == (b.text, b.weight, b.label)
+            assert (a.image is None) == (b.image is None)
+            if b.image is not None:
+                assert a.image.dtype == np.float32 and np.array_equal(a.image, b.image)
+    assert got.objects[1].images == [] and got.objects[1].negatives == []
+
+
+def object_target(fields: dict) -> dict:
+    return fields["objects"][0]["images"][0]
+
+
+@pytest.mark.parametrize(
+    ("change", "pattern"),
+    [
+        (lambda f, a: f.pop("images"), "start message lacks 'images'"),
+        (lambda f, a: f["objects"][0].pop("negatives"), "object 0 lacks 'negatives'"),
+        (lambda f, a: object_target(f).update(size=[3]), "'size' must be null or"),
+        (lambda f, a: object_target(f).update(size=[0, 5]), "'size' must be null or"),
+        (lambda f, a: object_target(f).update(size=[3, MAX_IMAGE_SIDE + 1]), "'size' must be"),
+        (lambda f, a: object_target(f).update(size=[3.0, 5]), "'size' must be null or"),
+        (lambda f, a: object_target(f).update(size=None), "give a text or an image's size"),
+        (lambda f, a: object_target(f).update(text="x"), "give a text or an image's size"),
+        (lambda f, a: object_target(f).update(weight="1"), "'weight' must be a number"),
+        (lambda f, a: object_target(f).update(weight=True), "'weight' must be a number"),
+        (lambda f, a: object_target(f).pop("label"), "lacks 'label'"),
+        (lambda f, a: f["negatives"].append(7), "negatives 1 must be a JSON object"),
+        (lambda f, a: f.update(images=[f["negatives"][0]] * (MAX_TARGETS + 1)), "more than 16"),
+        (lambda f, a: a.update(pixels=a["pixels"][:-1]), "'pixels' has shape"),
+        (lambda f, a: a.update(pixels=a["pixels"].astype(np.float64)), "'pixels' is float64"),
+        (lambda f, a: a.pop("pixels"), "lacks the array 'pixels'"),
+        (lambda f, a: a["pixels"].__setitem__((0, 0), np.nan), "'pixels' holds NaN"),
+    ],
+)
+def test_a_malformed_target_is_a_protocol_error_before_any_image_is_made(change, pattern):
+    fields, arrays = encode_start(targets_request())
+    change(fields, arrays)
+    with pytest.raises(ProtocolError, match=pattern):
+        decode_start(wire("start", fields, arrays))
+
+
+@pytest.mark.parametrize(
+    ("change", "pattern"),
+    [
+        (lambda f, a: f["negatives"][0].update(text=" "), "the scene: target: the text is empty"),
+        (
+            lambda f, a: f["images"][0].update(weight=-1),
+            "the scene: target 'scene.png': the weight",
+        ),
+        (lambda f, a: a["pixels"].__setitem__((0, 0), -0.5), "the scene: image 'scene.png'"),
+    ],
+)
+def test_a_bad_target_of_the_scene_is_a_protocol_error(change, pattern):
+    """Blender checks its targets before sending them: one the worker's checks refuse is a
+    broken message (only objects have their own ValueError, naming them)."""
+    fields, arrays = encode_start(targets_request())
+    arrays = {**arrays, "pixels": arrays["pixels"].copy()}
+    change(fields, arrays)
+    with pytest.raises(ProtocolError, match=f"start message: {pattern}"):
+        decode_start(wire("start", fields, arrays))
+
+
+def test_pixels_without_an_image_target_are_refused():
+    fields, arrays = start_fields()
+    arrays["pixels"] = np.zeros((4, 3), np.float32)
+    with pytest.raises(ProtocolError, match="no target is an image"):
+        decode_start(wire("start", fields, arrays))
+
+
+@pytest.mark.parametrize(
+    ("change", "pattern"),
+    [
+        (
+            lambda f, a: object_target(f).update(weight=0),
+            r"^object 'A': target 'a.png': the weight",
+        ),
+        (lambda f, a: object_target(f).update(weight=-2.5), "the weight must be a finite number"),
+        # Rows 0-4 are the scene's images (4x1, 1x1), then object A's 3x5 one.
+        (lambda f, a: a["pixels"].__setitem__((5, 1), 1.5), r"^object 'A': image 'a.png' must"),
+    ],
+)
+def test_a_target_its_own_checks_refuse_is_a_value_error_naming_where(change, pattern):
+    fields, arrays = encode_start(targets_request())
+    arrays = {**arrays, "pixels": arrays["pixels"].copy()}
+    change(fields, arrays)
+    with pytest.raises(ValueError, match=pattern) as info:
+        decode_start(wire("start", fields, arrays))
+    assert not isinstance(info.value, ProtocolError)
 
 
 # --------------------------------------------------------------------------------------------

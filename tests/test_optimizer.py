@@ -167,9 +167,12 @@ class FlakyGuidance:
         self.inner, self.bad_calls, self.calls = inner, set(bad_calls), 0
         self.input_sizes = inner.input_sizes
 
-    def loss(self, images, prompts=None, *, targets=None):
+    def __getattr__(self, name):  # embedding the targets: the inner guidance's
+        return getattr(self.inner, name)
+
+    def loss(self, images, prompts=None, **targets):
         self.calls += 1
-        value = self.inner.loss(images, prompts, targets=targets)
+        value = self.inner.loss(images, prompts, **targets)
         return value * float("nan") if self.calls in self.bad_calls else value
 
 
@@ -190,11 +193,14 @@ class ExhaustedGuidance:
         self.inner, self.at, self.error, self.calls = inner, at, error, 0
         self.input_sizes = inner.input_sizes
 
-    def loss(self, images, prompts=None, *, targets=None):
+    def __getattr__(self, name):  # embedding the targets: the inner guidance's
+        return getattr(self.inner, name)
+
+    def loss(self, images, prompts=None, **targets):
         self.calls += 1
         if self.calls >= self.at:
             raise self.error
-        return self.inner.loss(images, prompts, targets=targets)
+        return self.inner.loss(images, prompts, **targets)
 
 
 @pytest.mark.parametrize(

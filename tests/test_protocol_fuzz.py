@@ -53,6 +53,7 @@ from clipmesh.protocol import (
     iter_messages,
 )
 from clipmesh.scene import SceneObject
+from clipmesh.targets import Target
 from clipmesh.worker.messages import (
     ObjectUpdate,
     StartRequest,
@@ -124,9 +125,18 @@ def base_messages() -> dict[str, tuple[str, dict, dict]]:
         transform=np.diag([2.0, 2.0, 2.0, 1.0]),
         prompt="a red one",
         level=1,
+        images=[Target(image=rng.random((3, 2, 3)), weight=0.5, label="own.png")],
+        negatives=[Target(text="blurry"), Target(image=rng.random((1, 2, 3)))],
     )
     frozen = SceneObject("Ground", TETRA_VERTICES - 3, TETRA_FACES, trainable=())
-    request = StartRequest("a tetrahedron", [trained, frozen], "draft", {"iterations": 3})
+    request = StartRequest(
+        "a tetrahedron",
+        [trained, frozen],
+        "draft",
+        {"iterations": 3},
+        images=[Target(image=rng.random((2, 2, 3)), label="scene.png")],
+        negatives=[Target(text="red", weight=2.0)],
+    )
     request.streaming = Streaming(every=2, maps_every=2, maps_res=8)
     pixels = rng.random((2, 2, 4)).astype(np.float32)
     state = ObjectUpdate(0, TETRA_VERTICES.astype(np.float32), pixels, pixels)

@@ -116,8 +116,11 @@ class NanGuidance:
         self.inner = inner
         self.input_sizes = inner.input_sizes
 
-    def loss(self, images, prompts=None, *, targets=None):
-        return self.inner.loss(images, prompts, targets=targets) * float("nan")
+    def __getattr__(self, name):  # embedding the targets: the inner guidance's
+        return getattr(self.inner, name)
+
+    def loss(self, images, prompts=None, **targets):
+        return self.inner.loss(images, prompts, **targets) * float("nan")
 
 
 @triggers("numerically unstable")

@@ -1,5 +1,5 @@
-"""``python -m clipmesh generate``: a prompt (and optional meshes) in, OBJ + MTL + PNG and a
-.glb per object out.
+"""``python -m clipmesh generate``: a prompt or reference images (and optional meshes and
+negatives) in, OBJ + MTL + PNG and a .glb per object out.
 
 The .glb is always written, beside the object's OBJ (``{name}.glb``): the output is a folder
 of per-object files already, and the .glb is the one of them a game engine loads as it is
@@ -16,14 +16,17 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 from ..geometry import triangulate_loops
 from ..io import read_obj
 from ..io.alpha import ALPHA_OPTIONS
 from ..io.export import write_json, write_objects, write_preview_grid
+from ..io.images import image_target
 from ..optim.config import PRESETS, Config, parse_clip_spec, preset
 from ..scene import Scene, SceneObject, template_sphere
+from ..targets import Target, parse_weighted
 from .ranges import RANGE_OPTIONS, add_range_options
 
 log = logging.getLogger("clipmesh")
@@ -57,6 +60,28 @@ def add_parser(subparsers) -> None:
         "PNG maps and a .glb per object, the config as JSON and a preview grid.",
     )
     parser.add_argument("--prompt", help="what to make, e.g. 'a red chair'")
+    parser.add_argument(
+        "--image",
+        action="append",
+        default=[],
+        metavar="PATH[:WEIGHT]",
+        help="a reference image the result should look like (repeatable; with or without "
+        "--prompt; WEIGHT beside the prompt's 1, default 1)",
+    )
+    parser.add_argument(
+        "--negative",
+        action="append",
+        default=[],
+        metavar="TEXT[:WEIGHT]",
+        help="what the result should not look like, e.g. 'blurry' (repeatable; default weight 1)",
+    )
+    parser.add_argument(
+        "--negative-image",
+        action="append",
+        default=[],
+        metavar="PATH[:WEIGHT]",
+        help="an image the result should not look like (repeatable)",
+    )
     parser.add_argument("--preset", choices=sorted(PRESETS), default="standard")
     parser.add_argument(
         "--mesh",
@@ -159,15 +184,57 @@ def _load_object(path: Path, frozen: bool) -> SceneObject:
     )
 
 
-def build_scene(prompt: str, meshes: list[Path], frozen: list[Path]) -> Scene:
-    """The scene of a command line: the meshes (or the template sphere) and frozen context."""
+def build_scene(
+    prompt: str,
+    meshes: list[Path],
+    frozen: list[Path],
+    images: Sequence[Target] = (),
+    negatives: Sequence[Target] = (),
+) -> Scene:
+    """The scene of a command line: the meshes (or the template sphere) and frozen context,
+    scored against the prompt, the reference images and the negatives."""
     objects = [_load_object(p, False) for p in meshes] or [template_sphere()]
     objects += [_load_object(p, True) for p in frozen]
     names = [o.name for o in objects]
     for i, obj in enumerate(objects):  # file stems may repeat: make names unique
         if names.count(obj.name) > 1:
             obj.name = f"{obj.name}_{i}"
-    return Scene(objects, prompt)
+    return Scene(objects, prompt, list(images), list(negatives))
+
+
+def target_specs(args: argparse.Namespace) -> dict[str, list[str]]:
+    """The --image, --negative and --negative-image arguments as ``run.json`` keeps them:
+    absolute paths, every weight written out (so that ``VALUE:WEIGHT`` reads back the same
+    even for a file or a text that ends in a colon and a number).
+
+    Raises:
+        ValueError: for a weight that is not a finite number above 0.
+    """
+
+    def spec(value: str, what: str, path: bool) -> str:
+        value, weight = parse_weighted(value, what)
+        return f"{Path(value).resolve() if path else value}:{weight!r}"
+
+    return {
+        "images": [spec(v, "--image", True) for v in args.image],
+        "negatives": [spec(v, "--negative", False) for v in args.negative],
+        "negative_images": [spec(v, "--negative-image", True) for v in args.negative_image],
+    }
+
+
+def read_targets(specs: dict[str, list[str]]) -> tuple[list[Target], list[Target]]:
+    """(images, negatives) of ``target_specs``; the image files are read here.
+
+    Raises:
+        FileNotFoundError, ValueError: for a missing or unreadable image, or a bad weight.
+    """
+    images = [image_target(s) for s in specs.get("images", [])]
+    negatives = []
+    for text_spec in specs.get("negatives", []):
+        text, weight = parse_weighted(text_spec, "--negative")
+        negatives.append(Target(text=text, weight=weight))
+    negatives += [image_target(s) for s in specs.get("negative_images", [])]
+    return images, negatives
 
 
 def run(args: argparse.Namespace) -> int:
@@ -187,17 +254,27 @@ def run(args: argparse.Namespace) -> int:
         saved = _read_run(out)
         prompt, meshes, frozen = saved["prompt"], saved["meshes"], saved["frozen"]
         config = Config.from_dict(saved["config"])
-        # Run files written before --alpha existed: the default.
+        # Run files written before --alpha or --image existed: the defaults.
         alpha = args.alpha or saved.get("alpha", "auto")
+        specs = saved.get("targets", {})
     else:
-        if not args.prompt or not args.out:
-            log.error("error: --prompt and --out are needed (or --resume DIR)")
+        if not (args.prompt or args.image) or not args.out:
+            log.error("error: --prompt (or --image) and --out are needed (or --resume DIR)")
             return 2
-        out, prompt = args.out, args.prompt
+        out, prompt = args.out, args.prompt or ""
         meshes = [str(p.resolve()) for p in args.mesh]
         frozen = [str(p.resolve()) for p in args.frozen]
+        specs = None
         config = config_from_args(args)
         alpha = args.alpha or "auto"
+    try:
+        # Read before anything is written: a bad image or weight leaves no folder behind.
+        specs = target_specs(args) if specs is None else specs
+        images, negatives = read_targets(specs)
+    except (ValueError, FileNotFoundError) as error:  # or a resumed run's image moved away
+        log.error("error: %s", error)
+        return 2
+    if not args.resume:
         out.mkdir(parents=True, exist_ok=True)
         write_json(
             out / RUN_FILE,
@@ -205,12 +282,15 @@ def run(args: argparse.Namespace) -> int:
                 "prompt": prompt,
                 "meshes": meshes,
                 "frozen": frozen,
+                "targets": specs,
                 "config": config.to_dict(),
                 "alpha": alpha,
             },
         )
-    scene = build_scene(prompt, [Path(p) for p in meshes], [Path(p) for p in frozen])
-    write_json(out / "config.json", {"prompt": prompt, **config.to_dict()})
+    scene = build_scene(
+        prompt, [Path(p) for p in meshes], [Path(p) for p in frozen], images, negatives
+    )
+    write_json(out / "config.json", {"prompt": prompt, "targets": specs, **config.to_dict()})
 
     bars = []  # made on the first report, so that nothing shows before the models load
 

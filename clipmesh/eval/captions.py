@@ -8,7 +8,10 @@ from pathlib import Path
 
 from ..io.export import sanitize_name
 
-__all__ = ["DEFAULT_CAPTIONS", "caption_slug", "read_captions"]
+__all__ = ["CAPTIONS_FILE", "DEFAULT_CAPTIONS", "caption_slug", "read_captions"]
+
+#: A run folder's candidate captions (``run`` writes it, ``score`` ranks against it).
+CAPTIONS_FILE = "captions.txt"
 
 #: The paper's caption set (Dream Fields' object-centric COCO validation split), package data.
 DEFAULT_CAPTIONS = "coco_val_153.txt"

@@ -60,6 +60,7 @@ __all__ = [
     "end_to_end_settings",
     "held_out_renders",
     "normalised",
+    "primitive_image",
     "sample_surface",
     "shape_distances",
     "turned",
@@ -110,9 +111,18 @@ def end_to_end_settings(iterations: int | None = None, **overrides) -> dict:
     return settings
 
 
-def end_to_end_run(prompt: str, seed: int, *, iterations: int | None = None, **overrides):
+def end_to_end_run(
+    prompt: str,
+    seed: int,
+    *,
+    iterations: int | None = None,
+    images: Sequence = (),
+    negatives: Sequence = (),
+    **overrides,
+):
     """(scene, the generated object's ObjectResult): the template sphere, its vertices and
-    texture trainable, optimized toward ``prompt`` from ``seed`` with
+    texture trainable, optimized toward ``prompt`` (and reference ``images``, away from
+    ``negatives``: ``clipmesh.targets.Target`` lists) from ``seed`` with
     ``end_to_end_settings(iterations, **overrides)`` (by default END_TO_END_SETTINGS)."""
     from ..optim import generate, preset
     from ..scene import Scene, template_sphere
@@ -120,8 +130,37 @@ def end_to_end_run(prompt: str, seed: int, *, iterations: int | None = None, **o
     settings = end_to_end_settings(iterations, **overrides)
     sphere = template_sphere()
     sphere.trainable = frozenset({"vertices", "texture"})
-    scene = Scene([sphere], prompt)
+    scene = Scene([sphere], prompt, list(images), list(negatives))
     return scene, generate(scene, preset("offline", **settings, seed=seed)).objects[0]
+
+
+def primitive_image(
+    shape: str, colour: str, res: int = 128, azimuth: int = 1, background: float = 1.0
+) -> np.ndarray:
+    """[res,res,3] float32 image of a primitive of the vocabulary in one of its colours, from
+    the judge's held-out pose (azimuth ``azimuth`` of AZIMUTHS), rendered by our renderer on
+    ``background``: a reference image the shipped models know, for image-guided runs."""
+    from ..guidance.shipped import COLOURS
+    from ..optim.loop import ObjectResult
+    from ..optim.preview import render_result
+    from ..render.tangents import vertex_normals
+    from ..scene import Scene, SceneObject, plain_color
+
+    mesh = SHAPES[shape]()
+    rgba = np.array([*COLOURS[colour], 1.0])
+    albedo, uvs, uv_faces = plain_color(rgba, len(mesh.faces), None, None)
+    obj = SceneObject(shape, mesh.vertices, mesh.faces, uvs, uv_faces, albedo=albedo)
+    normals = vertex_normals(torch.as_tensor(mesh.vertices), torch.as_tensor(mesh.faces))
+    result = ObjectResult(
+        shape, mesh.vertices, normals.numpy(), mesh.faces, uvs, uv_faces, mesh.vertices, albedo,
+        np.tile([0.5, 0.5, 1.0], (4, 4, 1)),
+    )  # fmt: skip
+    low, high = mesh.vertices.min(0), mesh.vertices.max(0)
+    centre = (low + high) / 2
+    radius = float(np.linalg.norm(mesh.vertices - centre, axis=1).max())
+    cameras = held_out_views(centre, radius, AZIMUTHS, distance=JUDGE_DISTANCE)
+    view = render_result(Scene([obj], shape), [result], cameras, res=res, background=background)
+    return view[azimuth].numpy().astype(np.float32)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,4 +1,5 @@
-"""``python -m clipmesh.eval run``: generate the shapes of a caption file, resumably, by shards.
+"""``python -m clipmesh.eval run``: generate the shapes of a caption file (or of reference
+images), resumably, by shards.
 
 A **work unit** is one (ablation row, caption, sample). Sample ``s`` of every caption uses seed
 ``config.seed + s``: the paper makes 2 shapes per caption with different seeds, and every
@@ -12,6 +13,17 @@ folder::
         sphere.obj, sphere.mtl, sphere_albedo.png, sphere_normal.png, preview.png
         error.json     only if the unit failed (message and traceback)
         result.json    the marker: written last, atomically, once everything else is there
+
+With ``--images`` a unit is one (ablation row, reference image, sample) instead: the image is
+the scene's reference target (``Scene.images``), its caption, if the list gives one, the
+prompt (else the prompt is empty), and the folders are named after the image files::
+
+    DIR/references.json                                the images used (the candidates)
+    DIR/references/<image index>-<slug>.png            each image as it guided (8-bit sRGB)
+    DIR/captions.txt                                   only if the list gives captions
+    DIR/[<row>/]<image index>-<slug>/<sample>/
+        reference.png  the unit's own reference image, as it guided; result.json names it
+        ...            as above
 
 A unit with ``result.json`` is finished and skipped by a rerun. One without it is redone: from
 its checkpoint when ``unit.json`` holds the same config (an interrupted job continues where it
@@ -38,10 +50,18 @@ from typing import Any
 
 from ..cli.generate import ABLATION_FLAGS, INT_OPTIONS, build_scene, config_from_args
 from ..io.atomic import atomic_write
-from ..io.export import write_json, write_objects, write_preview_grid
+from ..io.export import write_json, write_objects, write_png, write_preview_grid
 from ..optim.config import PRESETS, Config
-from .captions import caption_slug, read_captions
+from .captions import CAPTIONS_FILE, read_captions
 from .paper import ABLATION_ROWS, AblationRow
+from .references import (
+    REFERENCE_FILE,
+    REFERENCES_FILE,
+    ReferenceImage,
+    entry_name,
+    read_references,
+    write_references,
+)
 
 __all__ = [
     "CAPTIONS_FILE",
@@ -63,7 +83,6 @@ log = logging.getLogger(__name__)
 MARKER = "result.json"
 UNIT_FILE = "unit.json"
 ERROR_FILE = "error.json"
-CAPTIONS_FILE = "captions.txt"
 CHECKPOINT = "checkpoint.pt"
 PREVIEW_VIEWS = 8
 
@@ -71,30 +90,45 @@ PREVIEW_VIEWS = 8
 @dataclass(frozen=True)
 class Unit:
     """One shape to make: caption ``caption_index`` of the file, sample ``sample``, in ``row``
-    (an ablation row's name, or None outside ``--ablation``)."""
+    (an ablation row's name, or None outside ``--ablation``); with ``reference`` (``--images``)
+    ``caption_index`` counts the images and ``caption`` is the image's, maybe ""."""
 
     caption_index: int
     caption: str
     sample: int
     row: str | None = None
+    reference: ReferenceImage | None = None
 
     def folder(self, root: str | os.PathLike, captions: int) -> Path:
         """``root/[row/]<index>-<slug>/<sample>``; the index is zero-padded to the width of
-        ``captions - 1`` (at least 3 digits), so folders sort in caption order."""
-        width = max(3, len(str(captions - 1)))
-        name = f"{self.caption_index:0{width}d}-{caption_slug(self.caption)}"
+        ``captions - 1`` (at least 3 digits), so folders sort in caption order; the slug is
+        the caption's, or the image file's name's for a reference image."""
+        name = entry_name(
+            self.caption_index,
+            self.caption if self.reference is None else self.reference.name,
+            captions,
+        )
         parts = [] if self.row is None else [self.row]
         return Path(root).joinpath(*parts, name, str(self.sample))
 
 
 def work_units(
-    captions: list[str], per_caption: int, rows: list[str | None] | None = None
+    captions: list[str],
+    per_caption: int,
+    rows: list[str | None] | None = None,
+    references: list[ReferenceImage] | None = None,
 ) -> list[Unit]:
-    """Every unit in a fixed order: rows, then captions, then samples."""
+    """Every unit in a fixed order: rows, then captions (or images), then samples.
+
+    Args:
+        references: one per caption (``--images``; their captions), or None.
+    """
     if per_caption < 1:
         raise ValueError(f"--per-caption must be at least 1, got {per_caption}")
+    if references is not None and len(references) != len(captions):
+        raise ValueError(f"{len(references)} reference images for {len(captions)} captions")
     return [
-        Unit(index, caption, sample, row)
+        Unit(index, caption, sample, row, None if references is None else references[index])
         for row in (rows or [None])
         for index, caption in enumerate(captions)
         for sample in range(per_caption)
@@ -178,15 +212,26 @@ def run_unit(
         "seed": config.seed,
         "config": config.to_dict(),
     }
+    if unit.reference is not None:
+        inputs["reference"] = unit.reference.record()
     saved = _read_json(folder / UNIT_FILE)
     if saved != json.loads(json.dumps(inputs)):
         # Another config made that checkpoint (or none did): it must not seed this run.
         (folder / CHECKPOINT).unlink(missing_ok=True)
+        if unit.reference is not None:  # before unit.json, which names it
+            write_png(folder / REFERENCE_FILE, unit.reference.image)
         write_json(folder / UNIT_FILE, inputs)
+    elif unit.reference is not None and not (folder / REFERENCE_FILE).is_file():
+        write_png(folder / REFERENCE_FILE, unit.reference.image)
     elif (folder / CHECKPOINT).exists():
         log.info("%s: continuing from its checkpoint", folder)
 
-    scene = build_scene(unit.caption, [], [])
+    if unit.reference is None:
+        scene = build_scene(unit.caption, [], [])
+    else:
+        from ..scene import Scene, template_sphere
+
+        scene = Scene([template_sphere()], unit.caption, images=[unit.reference.target()])
     bar = None
     if show_progress:
         from tqdm import tqdm
@@ -259,11 +304,17 @@ def _record_failure(folder: Path, error: BaseException) -> None:
         log.error("could not record the failure in %s: %s", folder, write_error)
 
 
-def _write_captions(root: Path, captions: list[str]) -> None:
+def _write_captions(root: Path, captions: list[str], *, images: bool = False) -> None:
     """``DIR/captions.txt``: the candidate set ``score`` ranks against. A folder run with
-    another caption list is refused, so that shapes of two lists never mix."""
+    another caption list, or (``images`` False) with reference images, is refused, so that
+    shapes of two lists never mix."""
     text = "\n".join(captions) + "\n"
     path = root / CAPTIONS_FILE
+    if not images and (root / REFERENCES_FILE).is_file():
+        raise ValueError(
+            f"{root} holds a reference-image run ({root / REFERENCES_FILE}); use another "
+            "--out folder"
+        )
     if path.is_file():
         if path.read_text(encoding="utf-8") != text:
             raise ValueError(
@@ -277,14 +328,27 @@ def _write_captions(root: Path, captions: list[str]) -> None:
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser(
         "run",
-        help="generate the shapes of a caption file (resumable, shardable)",
+        help="generate the shapes of a caption file or of reference images (resumable, shardable)",
         description="Generate --per-caption shapes for every caption (default: the paper's 153 "
-        "COCO captions), each in its own folder under --out; finished shapes are skipped.",
+        "COCO captions), or for every reference image (--images), each in its own folder "
+        "under --out; finished shapes are skipped.",
     )
     parser.add_argument("--captions", type=Path, help="caption file, one a line")
+    parser.add_argument(
+        "--images",
+        action="append",
+        metavar="DIR|LIST.txt|PATH[:WEIGHT]",
+        help="generate from reference images instead of captions, one unit per image "
+        "(repeatable): a folder (its image files, by name), a list file (a line "
+        "PATH[:WEIGHT], optionally a tab and a caption: the prompt beside the image) or one "
+        "image file",
+    )
     parser.add_argument("--out", type=Path, required=True, help="output folder")
     parser.add_argument(
-        "--per-caption", type=int, default=2, help="shapes per caption, seeds seed+0.. (2)"
+        "--per-caption",
+        type=int,
+        default=2,
+        help="shapes per caption (or image), seeds seed+0.. (2)",
     )
     parser.add_argument(
         "--shard",
@@ -335,7 +399,17 @@ def run(args: argparse.Namespace) -> int:
     if args.ablation and any(getattr(args, flag) for flag in ABLATION_FLAGS):
         raise ValueError("--ablation sets the switches itself: drop the --no-... options")
     index, count = parse_shard(args.shard)
-    captions = read_captions(args.captions)
+    references: list[ReferenceImage] | None = None
+    if getattr(args, "images", None):
+        if args.captions is not None:
+            raise ValueError(
+                "--captions and --images do not go together: caption the images in an "
+                "--images list file (PATH, a tab, the caption)"
+            )
+        references = read_references(args.images)
+        captions = [ref.caption for ref in references]
+    else:
+        captions = read_captions(args.captions)
     prior = args.prior_checkpoint
     args.prior_checkpoint = None  # rows decide where the prior goes
     base = config_from_args(args)
@@ -347,13 +421,20 @@ def run(args: argparse.Namespace) -> int:
             "without --prior the ablation has %d of its %d rows", len(rows), len(ABLATION_ROWS)
         )
     configs = {None if row is None else row.name: config for row, config in rows}
-    units = work_units(captions, args.per_caption, list(configs))
+    units = work_units(captions, args.per_caption, list(configs), references)
     mine = shard(units, index, count)
-    _write_captions(args.out, captions)
+    if references is None:
+        _write_captions(args.out, captions)
+    else:
+        write_references(args.out, references)
+        if any(ref.caption for ref in references):
+            _write_captions(args.out, [ref.caption for ref in references if ref.caption],
+                            images=True)  # fmt: skip
     log.info(
-        "%d units (%d captions x %d samples x %d rows); shard %d/%d has %d",
+        "%d units (%d %s x %d samples x %d rows); shard %d/%d has %d",
         len(units),
         len(captions),
+        "captions" if references is None else "images",
         args.per_caption,
         len(configs),
         index,
@@ -379,7 +460,8 @@ def run(args: argparse.Namespace) -> int:
     with logging_redirect_tqdm(), tqdm(mine, desc="shapes", unit="shape") as bar:
         for unit in bar:
             folder = unit.folder(args.out, len(captions))
-            bar.set_postfix_str(f"{unit.row + ' ' if unit.row else ''}{unit.caption[:30]}")
+            what = unit.caption or (unit.reference.name if unit.reference else "")
+            bar.set_postfix_str(f"{unit.row + ' ' if unit.row else ''}{what[:30]}")
             config = configs[unit.row].replace(seed=base.seed + unit.sample)
             try:
                 if run_unit(

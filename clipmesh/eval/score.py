@@ -9,6 +9,14 @@ its own caption should rank first among all captions of the file by cosine simil
 the evaluation model. R-precision is the mean over renders of that event; a tie at the top
 between the own caption and k - 1 others counts 1/k (the expectation under a random
 tie-break), so the score never depends on the order of the caption file.
+
+Shapes generated from reference images (``run --images``: their folders hold
+``reference.png``) are also scored against images: each render is a query, the candidates are
+all the reference images of the run (``DIR/references.json``'s and every shape's, one per
+distinct picture), embedded by the evaluation model as the guidance embeds a reference
+(``ClipGuidance.encode_reference``); the **image R-precision** is the share of renders whose
+own reference image ranks first, with the same tie rule. A shape with a caption beside its
+image counts in the text R-precision too; one without counts only in the image one.
 """
 
 from __future__ import annotations
@@ -27,6 +35,7 @@ from ..cli.generate import parse_clip_spec
 from ..io.export import sanitize_name, write_json
 from .captions import read_captions
 from .paper import ABLATION_ROWS, TABLE1, TABLE2, TABLE2_GENERATION_MODEL, paper_model
+from .references import ReferenceCandidates, reference_candidates
 from .run import CAPTIONS_FILE, MARKER
 
 __all__ = [
@@ -39,6 +48,7 @@ __all__ = [
     "own_caption_credit",
     "own_caption_rank",
     "r_precision",
+    "rank_renders",
     "run",
     "score",
 ]
@@ -96,6 +106,30 @@ def r_precision(similarity: Any, targets: Any) -> float:
     return float(credit.mean())
 
 
+def rank_renders(
+    renders: Sequence[np.ndarray], candidates: np.ndarray, own: Sequence[int]
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """R-precision of shapes' renders against candidate embeddings (captions or images).
+
+    Args:
+        renders: per shape [A,D] unit embeddings of its A held-out renders (A the same for all).
+        candidates: [C,D] unit embeddings of the candidates.
+        own: per shape the index of its own candidate.
+
+    Returns:
+        (R-precision in [0, 1] over all renders, [S] mean credit per shape, [S,A] rank of the
+        own candidate per render), ties as :func:`own_caption_credit`.
+    """
+    if not renders:
+        raise ValueError("no shapes to score")
+    azimuths = len(renders[0])
+    similarity = np.concatenate(renders) @ np.asarray(candidates).T
+    targets = np.repeat(np.asarray(own, dtype=np.int64), azimuths)
+    credit = own_caption_credit(similarity, targets).reshape(len(renders), azimuths)
+    ranks = own_caption_rank(similarity, targets).reshape(len(renders), azimuths)
+    return r_precision(similarity, targets), credit.mean(axis=1), ranks
+
+
 # --------------------------------------------------------------------------------------------
 # Finished shapes and their held-out renders.
 
@@ -114,6 +148,12 @@ class FinishedShape:
     @property
     def row(self) -> str | None:
         return self.marker.get("row")
+
+    @property
+    def reference(self) -> Path | None:
+        """Its reference image (``run --images``: ``reference.png``), or None."""
+        record = self.marker.get("reference")
+        return None if not record else self.folder / record["file"]
 
 
 def find_shapes(root: str | Path) -> list[FinishedShape]:
@@ -169,7 +209,9 @@ def load_shape(shape: FinishedShape):
                 normal_map,
             )
         )
-    return Scene(objects, shape.caption), results
+    # The scene only carries the objects to the renderer: a shape made from an image alone
+    # has no prompt, and the Scene wants one (or an image target) to be valid.
+    return Scene(objects, shape.caption or "(reference image)"), results
 
 
 def held_out_views(
@@ -232,27 +274,40 @@ def score(
     Returns:
         A JSON-ready dict: the view settings, the models, and per row (None outside the
         ablation) the R-precision per model in [0, 1], the paper's figure where it has one
-        (in %), and per shape its mean credit and the rank of its caption per view.
+        (in %), and per shape its mean credit and the rank of its caption per view. Where
+        shapes have reference images: ``references`` (the image candidates) and per row
+        ``image_r_precision`` per model, ``image_shapes`` and ``text_shapes`` (how many
+        shapes each ranking counts; ``r_precision`` is None where no shape has a caption),
+        and per shape ``reference``, ``image_credit`` and ``image_rank``.
     """
     root = Path(root)
     shapes = find_shapes(root)
     if not shapes:
         raise ValueError(f"{root}: no finished shapes ({MARKER}) found")
-    candidates = _candidates(root, shapes, captions)
+    captioned = [s for s in shapes if s.caption]
+    candidates = _candidates(root, captioned, captions) if captioned else []
+    references = reference_candidates(
+        root, {s.folder: s.reference for s in shapes if s.reference is not None}
+    )
     views = _HeldOut(azimuths, elevation_deg, fov_deg, distance, resolution)
-    embedded = _embed(shapes, candidates, models, views, device)
+    embedded = _embed(
+        shapes, candidates, [] if references is None else references.images, models, views, device
+    )
     index = {caption: i for i, caption in enumerate(candidates)}
     rows = [
-        _score_row(row, shapes, index, embedded, models, root, azimuths)
+        _score_row(row, shapes, index, references, embedded, models, root, azimuths)
         for row in _row_order(shapes)
     ]
-    return {
+    scores = {
         "version": 1,
         "captions": len(candidates),
         "views": views.as_dict(),
         "models": list(models),
         "rows": rows,
     }
+    if references is not None:
+        scores["references"] = len(references.images)
+    return scores
 
 
 def _candidates(
@@ -305,21 +360,26 @@ class _HeldOut:
 
 @dataclass(frozen=True)
 class _Embedded:
-    """What each evaluation model (index k) saw: ``text[k]`` [C,D] the candidates' embeddings,
-    ``images[k][i]`` [A,D] those of shape i's held-out renders, one row per azimuth."""
+    """What each evaluation model (index k) saw: ``text[k]`` [C,D] the candidates' embeddings
+    (None without captioned shapes), ``images[k][i]`` [A,D] those of shape i's held-out
+    renders, one row per azimuth, ``references[k]`` [N,D] those of the reference images (None
+    without)."""
 
-    text: list[np.ndarray]
+    text: list[np.ndarray | None]
     images: list[list[np.ndarray]]
+    references: list[np.ndarray | None] | None = None
 
 
 def _embed(
     shapes: Sequence[FinishedShape],
     candidates: Sequence[str],
+    references: Sequence[np.ndarray],
     models: Sequence[str],
     views: _HeldOut,
     device: str,
 ) -> _Embedded:
-    """Load each evaluation model, embed the candidates, and render and embed every shape."""
+    """Load each evaluation model, embed the candidates (captions and reference images), and
+    render and embed every shape."""
     import torch
     from tqdm import tqdm
 
@@ -331,7 +391,13 @@ def _embed(
     members = [
         ClipGuidance([ModelSpec(*parse_clip_spec(spec))], device=torch_device) for spec in models
     ]
-    text = [g.encode_text(list(candidates))[0].cpu().numpy() for g in members]
+    text = [
+        g.encode_text(list(candidates))[0].cpu().numpy() if candidates else None for g in members
+    ]
+    refs = [
+        g.encode_reference(list(references))[0].cpu().numpy() if references else None
+        for g in members
+    ]
     images: list[list[np.ndarray]] = [[] for _ in members]
     for shape in tqdm(shapes, desc="scoring", unit="shape"):
         scene, objects = load_shape(shape)
@@ -342,7 +408,7 @@ def _embed(
             for k, guidance in enumerate(members):
                 embedded = guidance.encode_images(rendered.to(torch_device))[0]
                 images[k].append(embedded.cpu().numpy())
-    return _Embedded(text, images)
+    return _Embedded(text, images, refs)
 
 
 def _row_order(shapes: Sequence[FinishedShape]) -> list[str | None]:
@@ -358,39 +424,59 @@ def _score_row(
     row: str | None,
     shapes: Sequence[FinishedShape],
     index: dict[str, int],
+    references: ReferenceCandidates | None,
     embedded: _Embedded,
     models: Sequence[str],
     root: Path,
     azimuths: int,
 ) -> dict[str, Any]:
     """One row's entry of the scores: its shapes, and per model the R-precision, the paper's
-    figure and each shape's mean credit and per-view ranks."""
+    figure and each shape's mean credit and per-view ranks; the image R-precision and its
+    credits and ranks where shapes have reference images."""
     labels = {r.name: r.label for r in ABLATION_ROWS}
     picked = [i for i, s in enumerate(shapes) if s.row == row]
     generation = sorted({_generation(shapes[i].marker) for i in picked})
-    targets = np.repeat([index[shapes[i].caption] for i in picked], azimuths)
+    own = {} if references is None else references.own
+    texted = [n for n, i in enumerate(picked) if shapes[i].caption]
+    imaged = [n for n, i in enumerate(picked) if shapes[i].folder in own]
     entry: dict[str, Any] = {
         "row": row,
         "label": labels.get(row, row) if row else None,
         "generation": generation,
         "shapes": len(picked),
-        "renders": len(targets),
-        "r_precision": {},
+        "renders": len(picked) * azimuths,
+        "r_precision": {} if texted else None,
         "paper": {},
         "details": [
             {"folder": str(shapes[i].folder.relative_to(root)), "caption": shapes[i].caption}
             for i in picked
         ],
     }
+    if imaged:
+        entry.update(image_r_precision={}, image_shapes=len(imaged), text_shapes=len(texted))
+        for n in imaged:
+            entry["details"][n]["reference"] = references.labels[own[shapes[picked[n]].folder]]
+
+    def rank(spec: str, numbers: list[int], candidates, own: list[int], prefix: str) -> None:
+        """The R-precision of shapes ``numbers`` (of ``picked``) against ``candidates``, into
+        ``entry[prefix + "r_precision"]`` and each shape's ``prefix`` credit and rank."""
+        value, credit, ranks = rank_renders(
+            [embedded.images[k][picked[n]] for n in numbers], candidates, own
+        )
+        entry[f"{prefix}r_precision"][spec] = value
+        for n, c, r in zip(numbers, credit, ranks, strict=True):
+            entry["details"][n].setdefault(f"{prefix}credit", {})[spec] = float(c)
+            entry["details"][n].setdefault(f"{prefix}rank", {})[spec] = [int(x) for x in r]
+
     for k, spec in enumerate(models):
-        similarity = np.concatenate([embedded.images[k][i] for i in picked]) @ embedded.text[k].T
-        credit = own_caption_credit(similarity, targets).reshape(len(picked), azimuths)
-        ranks = own_caption_rank(similarity, targets).reshape(len(picked), azimuths)
-        entry["r_precision"][spec] = r_precision(similarity, targets)
-        entry["paper"][spec] = _paper_figure(row, generation, spec)
-        for detail, c, r in zip(entry["details"], credit, ranks, strict=True):
-            detail.setdefault("credit", {})[spec] = float(c.mean())
-            detail.setdefault("rank", {})[spec] = [int(x) for x in r]
+        # The paper's figures are for text-to-shape; an image-guided row is no match for them.
+        entry["paper"][spec] = None if imaged else _paper_figure(row, generation, spec)
+        if texted:
+            own_captions = [index[shapes[picked[n]].caption] for n in texted]
+            rank(spec, texted, embedded.text[k], own_captions, "")
+        if imaged:
+            own_images = [own[shapes[picked[n]].folder] for n in imaged]
+            rank(spec, imaged, embedded.references[k], own_images, "image_")
     return entry
 
 
@@ -434,14 +520,24 @@ def format_tables(scores: dict) -> str:
     the paper's CLIP-Mesh and Dream Fields figures) and Table 2 (ablation rows, ours and the
     paper's per evaluation model). Percentages."""
     views = scores["views"]
+    candidates = f"{scores['captions']} candidate captions"
+    if "references" in scores:
+        candidates = (
+            f"{scores['references']} reference images"
+            if not scores["captions"]
+            else f"{candidates} and {scores['references']} reference images"
+        )
     head = (
-        f"CLIP R-precision (%): {scores['captions']} candidate captions, held-out views at "
+        f"CLIP R-precision (%): {candidates}, held-out views at "
         f"{views['elevation_deg']:g} deg elevation, {len(views['azimuths_deg'])} azimuth(s)"
     )
     out = [head]
     plain = [r for r in scores["rows"] if r["row"] is None]
     ablation = [r for r in scores["rows"] if r["row"] is not None]
     for row in plain:
+        if "image_r_precision" in row:
+            out += ["", *_image_table(row, scores["models"])]
+            continue
         out += [
             "",
             f"Table 1: {row['shapes']} shapes, {row['renders']} renders; generated with "
@@ -468,17 +564,43 @@ def format_tables(scores: dict) -> str:
             f"Table 2 (ablation): generated with {', '.join(generation)} (paper: "
             f"{TABLE2_GENERATION_MODEL}); ours / paper per evaluation model",
         ]
+        images = any("image_r_precision" in row for row in ablation)
         lines = [["row", "shapes", *scores["models"]]]
+        if images:
+            lines[0] += [f"image {spec}" for spec in scores["models"]]
         for row in ablation:
             cells = [row["label"], str(row["shapes"])]
             for spec in scores["models"]:
                 paper = (row["paper"].get(spec) or {}).get("CLIP-Mesh")
                 cells.append(
-                    f"{_pct(row['r_precision'][spec])} / {'-' if paper is None else f'{paper:.1f}'}"
+                    f"{_pct(_text_value(row, spec))} / {'-' if paper is None else f'{paper:.1f}'}"
                 )
+            if images:
+                cells += [
+                    _pct((row.get("image_r_precision") or {}).get(spec))
+                    for spec in scores["models"]
+                ]
             lines.append(cells)
         out.append(_grid(lines))
     return "\n".join(out) + "\n"
+
+
+def _text_value(row: dict, spec: str) -> float | None:
+    return None if row["r_precision"] is None else row["r_precision"][spec]
+
+
+def _image_table(row: dict, models: Sequence[str]) -> list[str]:
+    """The lines of a plain row of image-guided shapes: text and image R-precision per model
+    (no paper figures: the paper's are for text-to-shape)."""
+    title = (
+        f"Reference images: {row['shapes']} shapes, {row['renders']} renders "
+        f"({row['image_shapes']} shapes with a reference image, {row['text_shapes']} with a "
+        "caption); generated with " + ", ".join(row["generation"])
+    )
+    lines = [["evaluation model", "text R-precision", "image R-precision"]]
+    for spec in models:
+        lines.append([spec, _pct(_text_value(row, spec)), _pct(row["image_r_precision"].get(spec))])
+    return [title, _grid(lines)]
 
 
 # --------------------------------------------------------------------------------------------
@@ -490,8 +612,9 @@ def add_parser(subparsers) -> None:
         "score",
         help="CLIP R-precision of the shapes of a run folder (Table 1 / Table 2)",
         description="Render every finished shape under DIR from the held-out views, rank all "
-        "captions for each render with each evaluation model, print the tables and write "
-        "the scores as JSON.",
+        "captions (and, for shapes made from reference images, all reference images) for "
+        "each render with each evaluation model, print the tables and write the scores as "
+        "JSON.",
     )
     parser.add_argument("dir", type=Path, metavar="DIR", help="a `run` output folder")
     parser.add_argument(

@@ -1,10 +1,12 @@
 """Guidance of the optimizer: CLIP scores of the renders against the prompt (``clip``).
 
-``ClipGuidance`` is a frozen open_clip ensemble with ``encode_text`` (cached), ``encode_images``
-(differentiable) and ``loss``; ``ModelSpec`` names a model (open_clip name and pretrained tag,
-or a local weights file); ``OfflineError`` is raised when weights are missing and cannot be
-fetched. ``DiffusionPrior`` (``prior``) samples CLIP image embeddings from text embeddings,
-and ``PriorTargets`` (``prior_targets``) turns it into the optimizer's prior-loss targets.
+``ClipGuidance`` is a frozen open_clip ensemble with ``encode_text`` (cached),
+``encode_images`` (differentiable), ``encode_reference`` (reference images, once) and
+``loss``; ``Objective`` (``objective``) weighs a view set's prompt and images and hinges its
+negatives; ``ModelSpec`` names a model (open_clip name and pretrained tag, or a local weights
+file); ``OfflineError`` is raised when weights are missing and cannot be fetched.
+``DiffusionPrior`` (``prior``) samples CLIP image embeddings from text embeddings, and
+``PriorTargets`` (``prior_targets``) turns it into the optimizer's prior-loss targets.
 ``shipped`` names the project's own offline CLIP models and their vocabulary.
 
 The names below are imported on first use: ``clip``, ``prior`` and ``prior_targets`` need
@@ -18,10 +20,12 @@ __all__ = [
     "DiffusionPrior",
     "ModelEntry",
     "ModelSpec",
+    "Objective",
     "OfflineError",
     "PriorConfig",
     "PriorTargets",
     "Tokenizer",
+    "embed_objective",
     "load_model",
     "resolve_weights",
 ]
@@ -35,6 +39,8 @@ _LAZY = {
     "Tokenizer": "clip",
     "load_model": "clip",
     "resolve_weights": "clip",
+    "Objective": "objective",
+    "embed_objective": "objective",
     "DiffusionPrior": "prior",
     "PriorConfig": "prior",
     "PriorTargets": "prior_targets",

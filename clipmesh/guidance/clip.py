@@ -41,6 +41,7 @@ from huggingface_hub.file_download import repo_folder_name
 from open_clip.constants import HF_CONFIG_NAME, HF_SAFE_WEIGHTS_NAME, HF_WEIGHTS_NAME
 from torch import Tensor, nn
 
+from .objective import Objective, objective_loss
 from .shipped import shipped_model_dir
 
 __all__ = [
@@ -633,12 +634,29 @@ class ClipGuidance(nn.Module):
             out.append(F.normalize(embeddings.float(), dim=-1))
         return out
 
+    @torch.no_grad()
+    def encode_reference(self, images: Sequence[Any]) -> list[Tensor]:
+        """Per model a ``[N, D_m]`` float32 tensor of unit embeddings of N reference images.
+
+        ``images``: each ``[H, W, 3]`` in [0, 1] (sRGB, as ``clipmesh.targets.prepare_image``
+        gives them), sizes differing: each model crops and resizes each one to its own input
+        as it does the renders. No gradient: they are fixed targets, embedded once a run.
+        """
+        per_image = [
+            self.encode_images(torch.as_tensor(image, dtype=torch.float32)[None])
+            for image in images
+        ]
+        if not per_image:
+            raise ValueError("encode_reference needs at least one image")
+        return [torch.cat([e[k] for e in per_image]) for k in range(len(self.members))]
+
     def loss(
         self,
         images: Tensor,
         prompts: Sequence[str] | str | None = None,
         *,
         targets: Sequence[Tensor] | None = None,
+        objective: Objective | None = None,
     ) -> Tensor:
         """Minus the mean cosine similarity of the images to their targets; a scalar.
 
@@ -649,14 +667,18 @@ class ClipGuidance(nn.Module):
         - ``targets``: per model a ``[D_m]`` or ``[B, D_m]`` embedding (e.g. the diffusion
           prior's samples, or embeddings of reference images), or None to leave that model
           out (a prior serves only the CLIP model it was trained for); normalized here. Not
-          detached: pass detached tensors for fixed targets.
+          detached: pass detached tensors for fixed targets;
+        - ``objective``: weighted positives and hinged negatives (``embed_objective``; the
+          loss of ``clipmesh.guidance.objective``, no longer bounded by [-1, 1] alone).
 
         ``images`` as in ``encode_images``. Differentiable with respect to ``images``.
         """
-        if (prompts is None) == (targets is None):
-            raise ValueError("give exactly one of prompts or targets")
+        if sum(x is not None for x in (prompts, targets, objective)) != 1:
+            raise ValueError("give exactly one of prompts, targets or objective")
         batch = images.shape[0]
         image_embeddings = self.encode_images(images)
+        if objective is not None:
+            return objective_loss(image_embeddings, objective)
         if prompts is not None:
             if isinstance(prompts, str):
                 prompts = [prompts]

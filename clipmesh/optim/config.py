@@ -54,6 +54,9 @@ class Config:
     # Loss.
     clip_models: tuple[tuple[str, str | None], ...] = (("ViT-B-32", "openai"),)
     clip_weight: float = 1.0
+    # The hinge of a negative target, in cosine units (clipmesh/guidance/objective.py): a
+    # view is pushed from a negative until it is this much closer to the prompt and images.
+    negative_margin: float = 0.1
     # The diffusion prior's loss, active when a prior is given (prior_checkpoint, or
     # generate(prior=...)); its weight is the paper's. prior_model is the CLIP model the prior
     # was trained for; prior_steps None samples fully (the paper's 1000 steps), else DDIM.
@@ -96,6 +99,8 @@ class Config:
             raise ValueError(f"initial_alpha must be in [0, 1] or None, got {self.initial_alpha}")
         if self.ambient < 0:
             raise ValueError(f"ambient must be >= 0, got {self.ambient}")
+        if not 0.0 <= self.negative_margin <= 2.0:
+            raise ValueError(f"negative_margin must be in [0, 2], got {self.negative_margin}")
         if self.reposition_limit < 0:
             raise ValueError(f"reposition_limit must be >= 0, got {self.reposition_limit}")
         if self.level < 0:

@@ -1,8 +1,9 @@
 """``generate``: the paper's optimization loop, the one API every front calls.
 
 One iteration: sample B views of the scene (cameras, lights, backgrounds, image offsets, half
-of them untextured early on), render them, score them under CLIP against the prompt (and each
-object's own prompt on views framed on it), add the Laplacian of the control meshes with its
+of them untextured early on), render them, score them under CLIP against the prompt, the
+reference images and the negatives (``guidance.objective``; and each object's own targets on
+views framed on it), add the Laplacian of the control meshes with its
 decaying weight (and the prior loss when a prior is configured), step Adam with the decaying
 learning rate, clamp the maps. A non-finite loss or parameter restores the last good state and
 halves the learning rate; three in a row stop the run with :class:`NumericalError`, which
@@ -19,6 +20,7 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -40,6 +42,9 @@ from .config import Config
 from .losses import laplacian_weight, lr_factor
 from .memory import OutOfMemory, is_out_of_memory, out_of_memory_message
 from .state import ObjectState, scene_mesh
+
+if TYPE_CHECKING:
+    from ..guidance import Objective
 
 __all__ = [
     "NumericalError",
@@ -293,6 +298,7 @@ class _Loop:
         ctx = _Context(
             scene, states, config, guidance, generator, device, res, centre, radius,
             _prior_targets(scene, config, guidance, device, prior) if prior_active else {},
+            _objectives(scene, config, guidance) if config.clip_weight else {},
             noise_generator=None if device.type == "cpu" else torch.Generator(device=device),
         )  # fmt: skip
         good = _snapshot(params, optimizer)
@@ -421,7 +427,33 @@ def _prior_targets(
     if prior is None:
         prior = _load_prior(config, guidance, device)
     prompts = {scene.prompt} | {o.prompt for o in scene.objects if o.prompt}
-    return {p: list(prior(p)) for p in prompts}
+    return {p: list(prior(p)) for p in prompts if p.strip()}
+
+
+def _objectives(scene: Scene, config: Config, guidance) -> dict[str | None, Objective]:
+    """What each set of views is scored against, embedded once: None -> the scene's views
+    (its prompt, images, negatives); an object's name -> the views framed on it, for each
+    object with targets of its own. Those views pull toward the object's prompt and images,
+    or the scene's where it has none (an object with negatives alone), and are pushed from
+    the object's negatives only: each object's targets reach its own views and no others."""
+    from ..guidance import embed_objective
+
+    margin = config.negative_margin
+    objectives = {None: embed_objective(
+        guidance, scene.prompt, scene.images, scene.negatives, margin=margin
+    )}  # fmt: skip
+    for obj in scene.objects:
+        if not obj.has_own_targets:
+            continue
+        own = bool(obj.prompt or obj.images)
+        prompt, images = (obj.prompt, obj.images) if own else (scene.prompt, scene.images)
+        objectives[obj.name] = embed_objective(
+            guidance, prompt, images, obj.negatives, margin=margin
+        )
+    for name, objective in objectives.items():
+        where = "the scene's views" if name is None else f"the views of {name!r}"
+        log.info("%s: %s", where, objective.describe())
+    return objectives
 
 
 @dataclass
@@ -438,6 +470,8 @@ class _Context:
     centre: np.ndarray  # the scene's bounding sphere
     radius: float
     prior_targets: dict[str, list[torch.Tensor]]
+    # None -> the scene's views; an object's name -> its framed views (``_objectives``).
+    objectives: dict[str | None, Objective]
     # Off the CPU, the backgrounds' white noise is drawn on the device (a [k,3,H,W] draw on the
     # host, and its copy, would cost more than the render), reseeded from ``generator`` for
     # every batch, so runs still resume exactly from the CPU generator's state.
@@ -459,15 +493,15 @@ def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.T
     images = views(ctx.centre, ctx.radius, config.batch)
     parts = {}
     if config.clip_weight:
-        parts["clip"] = config.clip_weight * guidance.loss(images, [scene.prompt])
+        parts["clip"] = config.clip_weight * guidance.loss(images, objective=ctx.objectives[None])
     if scene.prompt in prior_targets:
         parts["prior"] = config.prior_weight * guidance.loss(
             images, targets=prior_targets[scene.prompt]
         )
     for state in states:
-        prompt = state.obj.prompt
-        if not prompt:
+        if not state.obj.has_own_targets:
             continue
+        prompt = state.obj.prompt
         with torch.no_grad():
             points = state.rendered_points()[0]
             low, high = points.min(0).values, points.max(0).values
@@ -475,7 +509,10 @@ def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.T
             own_radius = float((points - (low + high) / 2).norm(dim=1).max())
         own = views(own_centre, own_radius, config.object_views or config.batch)
         if config.clip_weight:
-            parts[f"clip:{state.obj.name}"] = config.clip_weight * guidance.loss(own, [prompt])
+            objective = ctx.objectives[state.obj.name]
+            parts[f"clip:{state.obj.name}"] = config.clip_weight * guidance.loss(
+                own, objective=objective
+            )
         if prompt in prior_targets:
             parts[f"prior:{state.obj.name}"] = config.prior_weight * guidance.loss(
                 own, targets=prior_targets[prompt]

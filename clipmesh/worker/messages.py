@@ -16,6 +16,13 @@ Blender -> worker
     optional ``uvs`` [T,2] float32 + ``uv_faces`` [F,3] int32, optional ``albedo`` [H,W,4] and
     ``normal_map`` [H,W,3] float32 (row 0 at the top). The worker decodes them into the very
     ``SceneObject`` Blender built, whose own checks run again on the untrusted copy.
+    Reference images and negatives (:class:`~clipmesh.targets.Target`): ``images`` and
+    ``negatives``, on the message (the scene's) and on each object, are lists of
+    ``{"text", "weight", "label", "size"}`` (``text`` null and ``size`` [H, W] for an image);
+    every image's pixels, in the order the lists appear (the scene's images, its negatives,
+    then each object's), are the rows of one array ``pixels`` [sum H*W, 3] float32
+    (sRGB-encoded, row 0 at the top), absent when no target is an image: one array for any
+    number of images, so they never crowd out the objects' arrays (``MAX_ARRAYS``).
     ``stop``: no fields. The run ends at its next update (within ``Streaming.every``
     iterations) and the worker sends ``done``; closing the worker's stdin does the same.
 
@@ -59,6 +66,7 @@ import numpy as np
 
 from ..protocol import Message, ProtocolError
 from ..scene import SceneObject
+from ..targets import MAX_IMAGE_SIDE, MAX_TARGETS, Target
 
 __all__ = [
     "HEARTBEAT_INTERVAL_S",
@@ -130,13 +138,16 @@ class Streaming:
 
 @dataclass
 class StartRequest:
-    """A ``start`` message: the scene's objects and prompt, and the run's settings."""
+    """A ``start`` message: the scene's objects, prompt, reference images and negatives, and
+    the run's settings."""
 
     prompt: str
     objects: list[SceneObject]
     preset: str = "draft"
     config: dict[str, Any] = field(default_factory=dict)
     streaming: Streaming = field(default_factory=Streaming)
+    images: list[Target] = field(default_factory=list)
+    negatives: list[Target] = field(default_factory=list)
 
 
 @dataclass
@@ -331,9 +342,31 @@ def _object_arrays(i: int, obj: SceneObject) -> dict[str, np.ndarray]:
     return arrays
 
 
+def _target_fields(targets: Sequence[Target], pixels: list[np.ndarray]) -> list[dict[str, Any]]:
+    """The JSON of each target; each image's pixels appended to ``pixels`` as [H*W,3]."""
+    out = []
+    for target in targets:
+        size = None
+        if target.image is not None:
+            size = list(target.image.shape[:2])
+            pixels.append(target.image.reshape(-1, 3))
+        out.append({"text": target.text, "weight": target.weight, "label": target.label,
+                    "size": size})  # fmt: skip
+    return out
+
+
 def encode_start(request: StartRequest) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """(fields, arrays) of the ``start`` message for ``request``."""
-    objects, arrays = [], {}
+    objects, arrays, pixels = [], {}, []
+    fields = {
+        "prompt": request.prompt,
+        "preset": request.preset,
+        "config": dict(request.config),
+        "streaming": asdict(request.streaming),
+        "images": _target_fields(request.images, pixels),
+        "negatives": _target_fields(request.negatives, pixels),
+        "objects": objects,
+    }
     for i, obj in enumerate(request.objects):
         objects.append(
             {
@@ -342,17 +375,80 @@ def encode_start(request: StartRequest) -> tuple[dict[str, Any], dict[str, np.nd
                 "transform": obj.transform.tolist(),
                 "prompt": obj.prompt,
                 "level": obj.level,
+                "images": _target_fields(obj.images, pixels),
+                "negatives": _target_fields(obj.negatives, pixels),
             }
         )
         arrays.update(_object_arrays(i, obj))
-    fields = {
-        "prompt": request.prompt,
-        "preset": request.preset,
-        "config": dict(request.config),
-        "streaming": asdict(request.streaming),
-        "objects": objects,
-    }
+    if pixels:
+        arrays["pixels"] = np.concatenate(pixels).astype(np.float32, copy=False)
     return fields, arrays
+
+
+def _is_size(value: Any) -> bool:
+    return (
+        isinstance(value, list)
+        and len(value) == 2
+        and all(_is_int(v) and 1 <= v <= MAX_IMAGE_SIDE for v in value)
+    )
+
+
+def _target_list(fields: Mapping[str, Any], key: str, what: str) -> list[dict[str, Any]]:
+    """The checked JSON of a target list (types and bounds; values are Target's to check)."""
+    targets = _get(fields, key, lambda v: isinstance(v, list), "a list", what)
+    if len(targets) > MAX_TARGETS:
+        raise ProtocolError(f"{what}: {len(targets)} {key}, more than {MAX_TARGETS}")
+    checked = []
+    for k, target in enumerate(targets):
+        where = f"{what}, {key} {k}"
+        if not isinstance(target, dict):
+            raise ProtocolError(f"{where} must be a JSON object, got {_short(target)}")
+        text = _get(target, "text", lambda v: v is None or isinstance(v, str), "a string or null",
+                    where)  # fmt: skip
+        size = _get(target, "size", lambda v: v is None or _is_size(v),
+                    f"null or [height, width] in 1..{MAX_IMAGE_SIDE}", where)  # fmt: skip
+        if (text is None) == (size is None):
+            raise ProtocolError(f"{where}: give a text or an image's size")
+        checked.append({
+            "text": text,
+            "size": size,
+            "weight": _get(target, "weight", _is_number, "a number", where),
+            "label": _get(target, "label", lambda v: isinstance(v, str), "a string", where),
+        })  # fmt: skip
+    return checked
+
+
+class _Pixels:
+    """Hands out the images of the ``pixels`` array in order, once its length is checked."""
+
+    def __init__(self, message: Message, lists: Sequence[Sequence[dict[str, Any]]]) -> None:
+        sizes = [t["size"] for targets in lists for t in targets if t["size"] is not None]
+        total = sum(h * w for h, w in sizes)
+        if total:
+            rows = _array(message, "pixels", "float32", (total, 3))
+            self.rows = _finite_array(rows, "pixels")
+        elif "pixels" in message.arrays:
+            raise ProtocolError("start message: 'pixels' is sent but no target is an image")
+        self.start = 0
+
+    def targets(
+        self, fields: Sequence[dict[str, Any]], what: str, error: type[ValueError] = ValueError
+    ) -> list[Target]:
+        """The Targets of one list, refused as ``error`` with ``what`` first: an object's as
+        the ValueError its own checks raise, the scene's as a ProtocolError (Blender checked
+        them before they were sent)."""
+        out = []
+        for target in fields:
+            image = None
+            if target["size"] is not None:
+                h, w = target["size"]
+                image = self.rows[self.start : self.start + h * w].reshape(h, w, 3)
+                self.start += h * w
+            try:
+                out.append(Target(target["text"], image, target["weight"], target["label"]))
+            except ValueError as refused:
+                raise error(f"{what}: {refused}") from None
+        return out
 
 
 def _object_fields(i: int, fields: Any) -> dict[str, Any]:
@@ -368,10 +464,14 @@ def _object_fields(i: int, fields: Any) -> dict[str, Any]:
             fields, "prompt", lambda v: v is None or isinstance(v, str), "a string or null", what
         ),
         "level": _get(fields, "level", _is_level, "an integer or null", what),
+        "images": _target_list(fields, "images", what),
+        "negatives": _target_list(fields, "negatives", what),
     }
 
 
-def _decode_object(message: Message, i: int, fields: dict[str, Any]) -> SceneObject:
+def _decode_object(
+    message: Message, i: int, fields: dict[str, Any], pixels: _Pixels
+) -> SceneObject:
     faces = _array(message, f"{i}.faces", "int32", (None, 3))
     arrays = {
         "vertices": _array(message, f"{i}.vertices", "float64", (None, 3)),
@@ -380,6 +480,12 @@ def _decode_object(message: Message, i: int, fields: dict[str, Any]) -> SceneObj
         "uv_faces": _optional(message, f"{i}.uv_faces", "int32", (len(faces), 3)),
         "albedo": _optional(message, f"{i}.albedo", "float32", (None, None, 4)),
         "normal_map": _optional(message, f"{i}.normal_map", "float32", (None, None, 3)),
+    }
+    what = f"object {fields['name']!r}"
+    fields = {
+        **fields,
+        "images": pixels.targets(fields["images"], what),
+        "negatives": pixels.targets(fields["negatives"], what),
     }
     # SceneObject checks the values (mesh, UVs, maps, transform, parts, level): one place.
     try:
@@ -415,10 +521,16 @@ def decode_start(message: Message) -> StartRequest:
         streaming = Streaming(**{k: v for k, v in streaming.items() if k in known})
     except ValueError as error:
         raise ProtocolError(f"start message: bad 'streaming': {error}") from None
+    images = _target_list(f, "images", what)
+    negatives = _target_list(f, "negatives", what)
     # All types first: a bad field of the last object is refused before any mesh is checked.
     checked = [_object_fields(i, o) for i, o in enumerate(objects)]
-    decoded = [_decode_object(message, i, o) for i, o in enumerate(checked)]
-    return StartRequest(prompt, decoded, preset, config, streaming)
+    lists = [images, negatives, *(t for o in checked for t in (o["images"], o["negatives"]))]
+    pixels = _Pixels(message, lists)
+    scene_images = pixels.targets(images, "start message: the scene", ProtocolError)
+    scene_negatives = pixels.targets(negatives, "start message: the scene", ProtocolError)
+    decoded = [_decode_object(message, i, o, pixels) for i, o in enumerate(checked)]
+    return StartRequest(prompt, decoded, preset, config, streaming, scene_images, scene_negatives)
 
 
 # --------------------------------------------------------------------------------------------

@@ -437,7 +437,8 @@ class Worker:
             return self.fail("input", f"the first message must be 'start', not {message.type!r}")
         try:
             self.request = messages.decode_start(message)
-            scene = Scene(self.request.objects, self.request.prompt)
+            request = self.request
+            scene = Scene(request.objects, request.prompt, request.images, request.negatives)
             config = config_from_request(self.request)
         except Exception as error:  # ProtocolError and MeshError are ValueErrors, clear ones
             return self.fail("input", _input_message(error, ValueError))

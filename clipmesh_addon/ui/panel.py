@@ -1,4 +1,5 @@
-"""The CLIP-Mesh sidebar panel and its sub-panels: run, settings, model, objects."""
+"""The CLIP-Mesh sidebar panel and its sub-panels: run (the prompt, reference images and
+negatives), settings, model, objects (each with its own prompt, images and negatives)."""
 
 from __future__ import annotations
 
@@ -20,14 +21,56 @@ def _draw_message(layout, text: str, icon: str) -> None:
         layout.label(text=line, icon=icon if i == 0 else "BLANK1")
 
 
+def _target_operator(layout, idname: str, owner: str, kind: str, icon: str, text: str = ""):
+    """A button of ``operators/targets.py`` that edits ``owner``'s (an object's name, or empty
+    for the scene's) list ``kind``; the operator, for further properties."""
+    op = layout.operator(idname, text=text, icon=icon)
+    op.owner, op.kind = owner, kind
+    return op
+
+
+def draw_guidance(layout, props, owner: str) -> None:
+    """The negative prompts and the reference images of the scene's settings (``owner``
+    empty) or of the object named ``owner`` (``properties._Guidance``): one line a negative
+    prompt (its text, weight, and add or remove), one a reference image (the image with its
+    open button, weight, the pull-or-push toggle, remove), and a button that adds an image."""
+    column = layout.column(align=True)
+    row = column.row(align=True)
+    row.prop(props, "negative_prompt", text="", icon="CANCEL")
+    row.prop(props, "negative_weight", text="")
+    _target_operator(row, "clipmesh.target_add", owner, "NEGATIVE_PROMPT", "ADD")
+    for index, item in enumerate(props.negative_prompts):
+        row = column.row(align=True)
+        row.prop(item, "text", text="", icon="CANCEL")
+        row.prop(item, "weight", text="")
+        op = _target_operator(row, "clipmesh.target_remove", owner, "NEGATIVE_PROMPT", "X")
+        op.index = index
+    column = layout.column(align=True)
+    for index, item in enumerate(props.image_targets):
+        split = column.split(factor=0.6, align=True)
+        split.template_ID(item, "image", open="image.open")
+        row = split.row(align=True)
+        row.prop(item, "weight", text="")
+        # Plus: pulled toward; minus: pushed away from.
+        row.prop(item, "negative", text="", icon="REMOVE" if item.negative else "ADD")
+        op = _target_operator(row, "clipmesh.target_remove", owner, "IMAGE", "X")
+        op.index = index
+    _target_operator(
+        column, "clipmesh.target_add", owner, "IMAGE", "IMAGE_DATA", text="Add Reference Image"
+    )
+
+
 class CLIPMESH_PT_main(_Sidebar, bpy.types.Panel):
     bl_label = "CLIP-Mesh"
 
     def draw(self, context: bpy.types.Context) -> None:
         layout = self.layout
         settings = context.scene.clipmesh
-        layout.prop(settings, "prompt", text="")
         running = session.active_session()
+        guidance = layout.column()
+        guidance.enabled = running is None
+        guidance.prop(settings, "prompt", text="")
+        draw_guidance(guidance, settings, "")
         row = layout.row(align=True)
         row.scale_y = 1.4
         if running is None:
@@ -111,6 +154,7 @@ class CLIPMESH_PT_objects(_Sidebar, bpy.types.Panel):
                 row.prop(props, "train_normal", toggle=True)
                 box.prop(props, "level")
             box.prop(props, "prompt")
+            draw_guidance(box, props, obj.name)
         layout.operator("clipmesh.restore_original", icon="LOOP_BACK")
 
 

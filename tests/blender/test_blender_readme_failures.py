@@ -99,6 +99,34 @@ def test_objects_that_cannot_take_part(
     return produced
 
 
+@triggers("Cannot start: the scene: image 'Name' has no pixels: its file '...' is missing")
+def test_a_reference_image_whose_file_is_gone(
+    bpy, scene, session_module, tmp_path, worker_python, monkeypatch
+):
+    """A reference image named "Name" whose file was deleted after it was loaded (a .blend
+    moved without its textures), on the scene and on an object."""
+    path = tmp_path / "Name.png"
+    source = bpy.data.images.new("source", 2, 2)
+    source.filepath_raw, source.file_format = str(path), "PNG"
+    source.save()
+    image = bpy.data.images.load(str(path))
+    image.name = "Name"
+    path.unlink()  # loaded lazily: the pixels are read at the start
+    obj = cube(bpy, "Name")
+    started = []
+    monkeypatch.setattr(session_module, "WorkerProcess", lambda *a, **k: started.append(a))
+    settings = fake_worker(tmp_path, worker_python, "waits")
+    produced = []
+    for owner in (scene.clipmesh, obj.clipmesh):  # the scene's row, then the object's
+        owner.image_targets.add().image = image
+        with pytest.raises(session_module.SessionError) as error:
+            session_module.Session.start(bpy.context, [obj], settings)
+        produced.append(str(error.value))
+        owner.image_targets.clear()
+    assert not started and session_module.active_session() is None
+    return produced
+
+
 @triggers(
     "NVIDIA driver 470.82.01 is older than the 525.60.13 that torch's CUDA 12.6 build needs: "
     "installing the CPU build",

@@ -8,6 +8,7 @@ and how they land on the scene's settings are checked in-process, against the en
 
 import importlib
 import importlib.util
+import re
 import subprocess
 import sys
 
@@ -101,6 +102,25 @@ def test_headless_run_writes_the_blend_and_a_glb_blender_reads_back(
 
 
 @pytest.mark.slow
+def test_headless_run_guided_by_a_reference_image_alone_finishes(
+    bpy, scene_file, tiny_model, worker_python, tmp_path
+):
+    """An empty prompt, a reference image and negatives: the worker takes the start message
+    and runs to the end."""
+    reference = _png(bpy, tmp_path / "reference.png", (0.9, 0.2, 0.1, 1.0), size=(8, 8))
+    out = tmp_path / "guided.blend"
+    result = _generate(
+        scene_file, tiny_model, worker_python, tmp_path,
+        "--prompt", "", "--image", f"{reference}:0.5", "--negative", "blurry",
+        "--negative", "low detail:2", "--negative-image", f"{reference}:0.25",
+        "--objects", "Ball", "--out", str(out),
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "Finished after 4 iterations" in result.stdout
+    assert out.is_file()
+
+
+@pytest.mark.slow
 def test_headless_run_names_a_missing_object_and_exits_2(
     scene_file, tiny_model, worker_python, tmp_path
 ):
@@ -171,6 +191,15 @@ def test_the_options_land_on_the_scene_settings(bpy, extension, script):
         (("--fov", "30", "180"), "argument --fov: MAX must be below 180, got 180"),
         (("--fov", "30"), "argument --fov: expected 2 arguments"),
         (("--preset", "fast"), "argument --preset: invalid choice: 'fast'"),
+        (
+            ("--image", "a.png:nan"),
+            "argument --image: image 'a.png:nan': the weight 'nan' is not a finite number above 0",
+        ),
+        (
+            ("--negative", "blurry:-1"),
+            "argument --negative: negative 'blurry:-1': the weight '-1' is not a finite number",
+        ),
+        (("--negative-image", "b.png:inf"), "argument --negative-image: image 'b.png:inf'"),
     ],
 )
 def test_bad_options_are_usage_errors(extension, script, capsys, options, message):
@@ -180,6 +209,98 @@ def test_bad_options_are_usage_errors(extension, script, capsys, options, messag
         script.parse_args(argv, config.PRESETS)
     assert exit_info.value.code == 2
     assert message in capsys.readouterr().err
+
+
+def test_the_prompt_may_be_left_out_only_with_an_image(extension, script, capsys):
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    args = script.parse_args(["generate.py", "--image", "ref.png", "--out", "x"], config.PRESETS)
+    assert args.prompt is None and args.image == [("ref.png", 1.0)]
+    with pytest.raises(SystemExit) as exit_info:
+        script.parse_args(["generate.py", "--negative", "blurry", "--out", "x"], config.PRESETS)
+    assert exit_info.value.code == 2
+    assert "give a --prompt, an --image, or both" in capsys.readouterr().err
+
+
+def _png(bpy, path, rgba, size=(3, 2)):
+    """An 8-bit PNG at ``path`` of one colour, written by Blender."""
+    image = bpy.data.images.new(path.stem, *size, alpha=True)
+    image.pixels.foreach_set(np.tile(np.asarray(rgba, np.float32), size[0] * size[1]))
+    image.filepath_raw, image.file_format = str(path), "PNG"
+    image.save()
+    bpy.data.images.remove(image)
+    return path
+
+
+def test_the_guidance_options_reach_the_start_request(bpy, extension, script, tmp_path):
+    """--image, --negative (repeated) and --negative-image land on the scene's rows, and the
+    request Generate builds from them carries them to the worker, weights and pixels."""
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    scene_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_objects")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    ref = _png(bpy, tmp_path / "ref.png", (1.0, 0.0, 0.0, 1.0), size=(4, 3))
+    bad = _png(bpy, tmp_path / "bad.png", (0.0, 0.0, 1.0, 1.0))
+    argv = [
+        "generate.py", "--out", "x.blend", "--image", f"{ref}:0.5", "--negative", "blurry",
+        "--negative", "style: baroque:2", "--negative-image", str(bad), "--image", str(ref),
+    ]  # fmt: skip
+    args = script.parse_args(argv, config.PRESETS)
+    settings = bpy.context.scene.clipmesh
+    settings.negative_prompt = "from the .blend"  # replaced by the command line's
+    script.configure(settings, args, config)
+    script.set_guidance(settings, args)
+    assert settings.prompt == ""
+    assert (settings.negative_prompt, settings.negative_weight) == ("blurry", 1.0)
+    assert [(r.text, r.weight) for r in settings.negative_prompts] == [("style: baroque", 2.0)]
+    assert [(r.image.name, r.weight, r.negative) for r in settings.image_targets] == [
+        ("ref.png", 0.5, False), ("ref.png", 1.0, False), ("bad.png", 1.0, True)
+    ]  # fmt: skip
+    assert settings.image_targets[0].image == settings.image_targets[1].image  # loaded once
+
+    bpy.ops.clipmesh.add_template()
+    request = scene_objects.start_request(bpy.context, [bpy.context.view_layer.objects.active])
+    assert request.prompt == ""
+    assert [(t.label, t.weight, t.image.shape) for t in request.images] == [
+        ("ref.png", 0.5, (3, 4, 3)), ("ref.png", 1.0, (3, 4, 3))
+    ]  # fmt: skip
+    np.testing.assert_allclose(request.images[0].image, np.tile([1.0, 0.0, 0.0], (3, 4, 1)))
+    texts = [(t.text, t.weight) for t in request.negatives if t.text is not None]
+    assert texts == [("blurry", 1.0), ("style: baroque", 2.0)]
+    (pushed,) = [t for t in request.negatives if t.image is not None]
+    assert pushed.label == "bad.png" and pushed.image.shape == (2, 3, 3)
+
+
+def test_an_image_file_that_cannot_be_read_is_named(bpy, extension, script, tmp_path):
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    settings = bpy.context.scene.clipmesh
+    (tmp_path / "notes.png").write_text("not an image")
+    _png(bpy, tmp_path / "ok.png", (1.0, 1.0, 1.0, 1.0))
+    cases = {
+        ("--image", str(tmp_path / "missing.png")): "--image '{}': no such file",
+        ("--negative-image", str(tmp_path / "notes.png")): "--negative-image '{}': not an image",
+        ("--image", f"{tmp_path / 'ok.png'}:0.001"): "--image '{}': the weight 0.001 is below",
+    }
+    images = len(bpy.data.images)
+    for (flag, spec), message in cases.items():
+        args = script.parse_args(["generate.py", "--prompt", "x", "--out", "x", flag, spec],
+                                 config.PRESETS)  # fmt: skip
+        path = spec.rsplit(":", 1)[0] if spec.endswith(":0.001") else spec
+        with pytest.raises(ValueError, match="^" + re.escape(message.format(path))):
+            script.set_guidance(settings, args)
+    assert len(bpy.data.images) == images  # the unreadable file's datablock is not left over
+
+
+def test_a_missing_image_file_exits_2_before_anything_runs(tmp_path):
+    """The script itself: the message on stderr, exit code 2, no worker started, no file."""
+    out = tmp_path / "x.blend"
+    command = [
+        sys.executable, str(ROOT / "scripts" / "generate.py"), "--image", "nowhere.png:2",
+        "--out", str(out), "--python", str(tmp_path / "no-such-python"),
+    ]  # fmt: skip
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert "error: --image 'nowhere.png': no such file" in result.stderr
+    assert not out.exists()
 
 
 # The script run as Blender runs it (as __main__), with --help: it stops after parsing.

@@ -117,20 +117,30 @@ def test_start_config_carries_the_camera_framing(settings, extension):
 
 
 class _Layout:
-    """Records what a panel's draw puts on it (the bpy module has no window to draw in)."""
+    """Records what a panel's draw puts on it (the bpy module has no window to draw in): the
+    properties (``template_ID`` among them) in ``shown``, the buttons in ``operators``."""
 
-    def __init__(self, shown: list):
+    def __init__(self, shown: list, operators: list | None = None):
         self.shown = shown
+        self.operators = [] if operators is None else operators
 
     def prop(self, data, name, **options):
         self.shown.append((data, name, options.get("index", -1)))
 
+    def template_ID(self, data, name, **options):  # Blender's name
+        self.shown.append((data, name, -1))
+
+    def operator(self, idname, **_options):
+        button = SimpleNamespace(idname=idname)
+        self.operators.append(button)
+        return button
+
     def _child(self, *_args, **_options):
-        return _Layout(self.shown)
+        return _Layout(self.shown, self.operators)
 
     column = row = box = split = _child
 
-    def __getattr__(self, _name):  # labels, operators, separators: not recorded
+    def __getattr__(self, _name):  # labels, separators, progress: not recorded
         return lambda *args, **options: None
 
 
@@ -145,6 +155,51 @@ def test_the_settings_panel_shows_the_schedule_and_camera_fields(bpy, settings, 
         assert (name, -1) in names
     for name in FRAMING:
         assert (name, 0) in names and (name, 1) in names
+
+
+def _buttons(operators, idname):
+    return [(op.owner, op.kind, getattr(op, "index", None)) for op in operators
+            if op.idname == idname]  # fmt: skip
+
+
+def test_the_panels_show_the_scene_and_object_images_and_negatives(bpy, settings, extension):
+    """The scene's and each selected object's negative prompts and image rows are drawn, each
+    row with its image, weight, direction and a remove button that names its owner and row."""
+    panel = importlib.import_module(EXT_NAME + ".clipmesh_addon.ui.panel")
+    settings.image_targets.add()
+    settings.image_targets.add()
+    settings.negative_prompts.add()
+    bpy.ops.clipmesh.add_template()
+    ball = bpy.context.view_layer.objects.active
+    ball.name = "Ball"
+    ball.clipmesh.image_targets.add()
+
+    shown, operators = [], []
+    panel.CLIPMESH_PT_main.draw(SimpleNamespace(layout=_Layout(shown, operators)), bpy.context)
+    drawn = [(data, name) for data, name, _ in shown]
+    for name in ("prompt", "negative_prompt", "negative_weight"):
+        assert (settings, name) in drawn
+    for row in settings.image_targets:
+        assert all((row, name) in drawn for name in ("image", "weight", "negative"))
+    row = settings.negative_prompts[0]
+    assert (row, "text") in drawn and (row, "weight") in drawn
+    assert _buttons(operators, "clipmesh.target_remove") == [
+        ("", "NEGATIVE_PROMPT", 0), ("", "IMAGE", 0), ("", "IMAGE", 1)
+    ]  # fmt: skip
+    assert _buttons(operators, "clipmesh.target_add") == [
+        ("", "NEGATIVE_PROMPT", None), ("", "IMAGE", None)
+    ]  # fmt: skip
+
+    shown, operators = [], []
+    panel.CLIPMESH_PT_objects.draw(SimpleNamespace(layout=_Layout(shown, operators)), bpy.context)
+    drawn = [(data, name) for data, name, _ in shown]
+    props = ball.clipmesh
+    assert (props, "negative_prompt") in drawn and (props, "negative_weight") in drawn
+    assert (props.image_targets[0], "image") in drawn
+    assert _buttons(operators, "clipmesh.target_remove") == [("Ball", "IMAGE", 0)]
+    assert ("Ball", "IMAGE", None) in _buttons(operators, "clipmesh.target_add")
+    for data, name in drawn:  # every name drawn is a property of what it is drawn from
+        assert name in data.bl_rna.properties
 
 
 def test_progress_text(extension):
