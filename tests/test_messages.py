@@ -72,7 +72,7 @@ def test_the_good_start_message_decodes():
 
 
 def test_the_issue_repro_frame_is_a_protocol_error():
-    header = b'{"v":1,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
+    header = b'{"v":2,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
     with pytest.raises(ProtocolError):
         decode_start(raw_start(header))
     # The same object in an otherwise complete message: refused for the object's field.

@@ -87,7 +87,7 @@ WORKER_TIMEOUT_S = 60
 #: The JSON values substituted for every field in turn.
 OTHER_TYPES: list[Any] = [None, True, -1, 2**70, 1e308, "x", [], {}, [[[]]]]
 #: Versions other than 1, in the types JSON has.
-BAD_VERSIONS: list[Any] = [0, 2, -1, "1", 1.0, None, True, 2**70, [1], {}]
+BAD_VERSIONS: list[Any] = [0, 1, 3, -1, "2", 2.0, None, True, 2**70, [2], {}]
 #: Dtype names off the whitelist (and a few that are not names at all).
 BAD_DTYPES: list[Any] = ["bool", "object", "int16", ">f4", "<f8", "complex64", "U10", "V8"]
 BAD_DTYPES += ["", "float32 ", "O", 5, None, ["float32"]]
@@ -661,11 +661,11 @@ def spliced_start(**raw: str) -> bytes:
 
 ISSUE_FRAMES = {
     "repro": join(
-        b'{"v":1,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
+        b'{"v":2,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
     ),
     "5000-digits": spliced_start(**{"objects.0.level": "9" * 5000}),
     "shape-2**63": join(
-        {"v": 1, "type": "start", "arrays": [
+        {"v": 2, "type": "start", "arrays": [
             {"name": "0.faces", "dtype": "int32", "shape": [2**63, 0], "nbytes": 0}
         ]}
     ),

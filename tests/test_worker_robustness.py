@@ -38,7 +38,7 @@ def raw_frame(header: bytes) -> bytes:
 
 def huge_integer_frame(message_type: str) -> bytes:
     """A header with a 5000-digit integer: past Python's int conversion limit (4300)."""
-    header = b'{"v":1,"type":"%s","n":%s,"arrays":[]}' % (message_type.encode(), b"7" * 5000)
+    header = b'{"v":2,"type":"%s","n":%s,"arrays":[]}' % (message_type.encode(), b"7" * 5000)
     return raw_frame(header)
 
 
@@ -60,11 +60,11 @@ def run_bytes(data: bytes, worker: Worker | None = None) -> tuple[int, list[Mess
 
 NOT_A_NUMBER_MATRIX = [[{}, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
 HUGE_SHAPE = raw_frame(
-    b'{"v":1,"type":"start","arrays":[{"name":"0.faces","dtype":"int32",'
+    b'{"v":2,"type":"start","arrays":[{"name":"0.faces","dtype":"int32",'
     b'"shape":[9223372036854775808,0],"nbytes":0}]}'
 )
 ISSUE_REPRO = raw_frame(
-    b'{"v":1,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
+    b'{"v":2,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
 )
 
 

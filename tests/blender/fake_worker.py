@@ -16,7 +16,7 @@ import time
 
 
 def frame(header: dict, payload: bytes = b"") -> bytes:
-    data = json.dumps({"v": 1, **header}).encode()
+    data = json.dumps({"v": 2, **header}).encode()
     return struct.pack("<I", len(data)) + data + payload
 
 

@@ -72,7 +72,7 @@ def _frame(header: dict, arrays: dict[str, np.ndarray] | None = None) -> bytes:
              "nbytes": len(data)}
         )  # fmt: skip
         payload += data
-    data = json.dumps({"v": 1, **header, "arrays": entries}).encode()
+    data = json.dumps({"v": 2, **header, "arrays": entries}).encode()
     return struct.pack("<I", len(data)) + data + payload
 
 
