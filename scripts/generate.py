@@ -191,9 +191,11 @@ def load_image(path: str, flag: str):
 
 
 def set_guidance(settings, args: argparse.Namespace) -> None:
-    """The command line's reference images and negatives as the scene's rows, in place of the
-    .blend's (what the panel would show): the first --negative in the Negative Prompt field,
-    the others as further negative prompts; the images loaded with Blender's own reader.
+    """The command line's reference images and negatives as the scene's rows (what the panel
+    would show): --image and --negative-image, when given, in place of the .blend's image
+    rows; --negative, when given, in place of its negative prompts (the first in the Negative
+    Prompt field, the others as further ones). A list no flag names keeps the .blend's.
+    Images load with Blender's own reader.
 
     Raises:
         ValueError: naming the flag, for an image file that is missing or unreadable, or a
@@ -207,16 +209,18 @@ def set_guidance(settings, args: argparse.Namespace) -> None:
                 raise ValueError(f"{flag} {value!r}: the weight {weight:g} is below {lowest:g}")
     images = [(load_image(p, "--image"), w, False) for p, w in args.image]
     images += [(load_image(p, "--negative-image"), w, True) for p, w in args.negative_image]
-    settings.image_targets.clear()
-    for image, weight, negative in images:
-        row = settings.image_targets.add()
-        row.image, row.weight, row.negative = image, weight, negative
-    texts = list(args.negative)
-    settings.negative_prompt, settings.negative_weight = texts.pop(0) if texts else ("", 1.0)
-    settings.negative_prompts.clear()
-    for text, weight in texts:
-        row = settings.negative_prompts.add()
-        row.text, row.weight = text, weight
+    if images:
+        settings.image_targets.clear()
+        for image, weight, negative in images:
+            row = settings.image_targets.add()
+            row.image, row.weight, row.negative = image, weight, negative
+    if args.negative:
+        (text, weight), *others = args.negative
+        settings.negative_prompt, settings.negative_weight = text, weight
+        settings.negative_prompts.clear()
+        for text, weight in others:
+            row = settings.negative_prompts.add()
+            row.text, row.weight = text, weight
 
 
 def pick_objects(args: argparse.Namespace) -> list:

@@ -160,6 +160,13 @@ def test_files_are_read_at_their_depth_with_alpha_over_white(tmp_path):
     got = read_image(tmp_path / "cmyk.jpg")
     assert got.shape == (3, 3, 3) and got[..., 0].min() > 0.9 and got[..., 1:].max() < 0.1
 
+    int32 = np.array([[0, 255], [32768, 65535]], dtype=np.int32)  # PIL's mode "I" (TIFF)
+    Image.fromarray(int32).save(tmp_path / "int32.tif")
+    with Image.open(tmp_path / "int32.tif") as opened:
+        assert opened.mode == "I"
+    got = read_image(tmp_path / "int32.tif")
+    assert np.allclose(got[..., 0], int32 / 65535, atol=1e-6)  # 16-bit values, 255 stays dark
+
     Image.new("RGB", (3000, 30), (0, 128, 255)).save(tmp_path / "wide.png")
     got = read_image(tmp_path / "wide.png")
     assert got.shape == (10, 1024, 3)  # shrunk, not refused

@@ -256,7 +256,6 @@ def run(args: argparse.Namespace) -> int:
         config = Config.from_dict(saved["config"])
         # Run files written before --alpha or --image existed: the defaults.
         alpha = args.alpha or saved.get("alpha", "auto")
-        specs = saved.get("targets", {})
     else:
         if not (args.prompt or args.image) or not args.out:
             log.error("error: --prompt (or --image) and --out are needed (or --resume DIR)")
@@ -264,12 +263,11 @@ def run(args: argparse.Namespace) -> int:
         out, prompt = args.out, args.prompt or ""
         meshes = [str(p.resolve()) for p in args.mesh]
         frozen = [str(p.resolve()) for p in args.frozen]
-        specs = None
         config = config_from_args(args)
         alpha = args.alpha or "auto"
     try:
         # Read before anything is written: a bad image or weight leaves no folder behind.
-        specs = target_specs(args) if specs is None else specs
+        specs = saved.get("targets", {}) if args.resume else target_specs(args)
         images, negatives = read_targets(specs)
     except (ValueError, FileNotFoundError) as error:  # or a resumed run's image moved away
         log.error("error: %s", error)

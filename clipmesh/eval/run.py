@@ -214,15 +214,13 @@ def run_unit(
     }
     if unit.reference is not None:
         inputs["reference"] = unit.reference.record()
-    saved = _read_json(folder / UNIT_FILE)
-    if saved != json.loads(json.dumps(inputs)):
+    changed = _read_json(folder / UNIT_FILE) != json.loads(json.dumps(inputs))
+    if unit.reference is not None and (changed or not (folder / REFERENCE_FILE).is_file()):
+        write_png(folder / REFERENCE_FILE, unit.reference.image)  # before unit.json names it
+    if changed:
         # Another config made that checkpoint (or none did): it must not seed this run.
         (folder / CHECKPOINT).unlink(missing_ok=True)
-        if unit.reference is not None:  # before unit.json, which names it
-            write_png(folder / REFERENCE_FILE, unit.reference.image)
         write_json(folder / UNIT_FILE, inputs)
-    elif unit.reference is not None and not (folder / REFERENCE_FILE).is_file():
-        write_png(folder / REFERENCE_FILE, unit.reference.image)
     elif (folder / CHECKPOINT).exists():
         log.info("%s: continuing from its checkpoint", folder)
 

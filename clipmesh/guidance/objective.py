@@ -75,15 +75,9 @@ def _embed(guidance, targets: Sequence[Target]) -> list[Tensor]:
     by_image = guidance.encode_reference(images) if images else None
     out = []
     for k in range(len(guidance.members)):
-        rows, next_text, next_image = [], 0, 0
-        for target in targets:
-            if target.is_image:
-                rows.append(by_image[k][next_image])
-                next_image += 1
-            else:
-                rows.append(by_text[k][next_text])
-                next_text += 1
-        out.append(torch.stack(rows))
+        text_rows = iter(by_text[k] if texts else ())
+        image_rows = iter(by_image[k] if images else ())
+        out.append(torch.stack([next(image_rows if t.is_image else text_rows) for t in targets]))
     return out
 
 

@@ -53,10 +53,9 @@ def _pixels(image: Image.Image) -> tuple[np.ndarray, bool]:
     mode = image.mode
     if mode in ("I;16", "I;16L", "I;16B", "I;16N"):
         return np.asarray(image).astype(np.uint16), False
-    if mode == "I":  # 32-bit integer: PIL's mode for 16-bit PNGs of some encoders
-        values = np.asarray(image, dtype=np.int64)
-        top = 65535 if values.max(initial=0) > 255 else 255
-        return np.clip(values, 0, top).astype(np.float32) / top, False
+    if mode == "I":  # 32-bit integer: how PIL opens some 16-bit files (TIFF, older PNG readers)
+        values = np.clip(np.asarray(image, dtype=np.int64), 0, 65535)
+        return values.astype(np.uint16), False
     if mode == "F":  # float TIFF: scene-linear by convention
         return np.asarray(image, dtype=np.float32), True
     if mode in ("L", "LA", "RGB", "RGBA"):

@@ -436,10 +436,9 @@ class Worker:
         if message.type != "start":
             return self.fail("input", f"the first message must be 'start', not {message.type!r}")
         try:
-            self.request = messages.decode_start(message)
-            request = self.request
+            request = self.request = messages.decode_start(message)
             scene = Scene(request.objects, request.prompt, request.images, request.negatives)
-            config = config_from_request(self.request)
+            config = config_from_request(request)
         except Exception as error:  # ProtocolError and MeshError are ValueErrors, clear ones
             return self.fail("input", _input_message(error, ValueError))
         self.optimized = [i for i, obj in enumerate(scene.objects) if not obj.frozen]

@@ -269,6 +269,30 @@ def test_the_guidance_options_reach_the_start_request(bpy, extension, script, tm
     assert pushed.label == "bad.png" and pushed.image.shape == (2, 3, 3)
 
 
+def test_guidance_the_command_line_does_not_name_stays_as_the_blend_has_it(
+    bpy, extension, script, tmp_path
+):
+    """Only --negative given: the .blend's image rows stay; only --image given: its negative
+    prompts stay."""
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    settings = bpy.context.scene.clipmesh
+    kept = bpy.data.images.load(str(_png(bpy, tmp_path / "kept.png", (0.0, 1.0, 0.0, 1.0))))
+    settings.image_targets.add().image = kept
+    settings.negative_prompt, settings.negative_weight = "from the .blend", 2.0
+    args = script.parse_args(["generate.py", "--prompt", "x", "--out", "x", "--negative", "red"],
+                             config.PRESETS)  # fmt: skip
+    script.set_guidance(settings, args)
+    assert [r.image for r in settings.image_targets] == [kept]
+    assert settings.negative_prompt == "red"
+    settings.negative_prompt, settings.negative_weight = "from the .blend", 2.0
+    new = _png(bpy, tmp_path / "new.png", (1.0, 0.0, 0.0, 1.0))
+    args = script.parse_args(["generate.py", "--out", "x", "--image", str(new)], config.PRESETS)
+    script.set_guidance(settings, args)
+    assert [r.image.name for r in settings.image_targets] == ["new.png"]
+    assert (settings.negative_prompt, settings.negative_weight) == ("from the .blend", 2.0)
+
+
 def test_an_image_file_that_cannot_be_read_is_named(bpy, extension, script, tmp_path):
     config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
     bpy.ops.wm.read_factory_settings(use_empty=True)
