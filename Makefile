@@ -50,10 +50,21 @@ $(GLTF_STAMP): $(GLTF_VALIDATOR)/package.json $(GLTF_VALIDATOR)/package-lock.jso
 	cd $(GLTF_VALIDATOR) && npm ci --no-audit --no-fund --loglevel=error
 	touch $(GLTF_STAMP)
 
-test: $(STAMP) $(GLTF_STAMP)
-	$(PY) -m ruff check .
-	$(PY) -m pytest
-	$(MAKE) --no-print-directory test-blender42
+# Both suites at once, sized for two cores: the main one on two pytest-xdist workers (one torch
+# thread each; tests/conftest.py schedules whole modules, longest first) and the Blender 4.2 one
+# beside it (its tests mostly wait on the workers they start), its output kept in a log and shown
+# when the main suite ends. The last line gives the total time.
+PYTEST_WORKERS ?= 2
+BLENDER42_LOG := .pytest-blender42.log
+test: $(STAMP) $(STAMP42) $(GLTF_STAMP)
+	@start=$$(date +%s); \
+	$(PY) -m ruff check . || { echo "make test: ruff failed"; exit 1; }; \
+	$(MAKE) --no-print-directory test-blender42 >$(BLENDER42_LOG) 2>&1 & blender42=$$!; \
+	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadgroup; main=$$?; \
+	wait $$blender42; b42=$$?; \
+	echo "==== Blender 4.2 suite (make test-blender42) ===="; cat $(BLENDER42_LOG); \
+	echo "make test: $$(( $$(date +%s) - start )) s; main suite exit $$main, Blender 4.2 suite exit $$b42"; \
+	test $$main -eq 0 && test $$b42 -eq 0
 
 $(STAMP42): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11 or run 'make PYTHON=/path/to/python3.11'"; exit 1; }

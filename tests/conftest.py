@@ -1,23 +1,85 @@
+"""The suite's process settings and scheduling, for both the engine and the Blender tests.
+
+``make test`` runs the suite on two pytest-xdist workers, one per core of the 2-core machines
+it is sized for. Each worker, and every Python a test starts (workers, CLIs, headless
+scripts), runs torch on one thread: at the tests' sizes a second thread gains nothing (the
+end-to-end run's iteration takes 178 ms on one thread and 182 ms on two), and beside another
+busy process spinning worker threads made small tests some 30-50x slower. A test whose
+results were measured on two threads (the end-to-end runs, the pinned results, bit-identical
+runs) sets that count itself, so its results are what they were.
+
+Scheduling (``pytest_xdist_make_scheduler``): a test module is one unit of work, so that its
+module-scoped fixtures are built once; tests marked ``xdist_group(NAME)`` form one unit
+across modules, run one after another on one worker (the tests whose timing must not compete
+with each other). Units start longest first, by the CPU seconds their ``slow(seconds=...)``
+marks estimate (``pytest_collection_modifyitems``): the longest job starts at once and the
+short ones fill in behind it. An estimate only orders the work; it checks nothing.
+"""
+
+import os
 import sys
 from pathlib import Path
 
 import pytest
 
+# Before anything imports torch (its thread pool reads these once). PASSIVE: OpenMP's idle
+# threads sleep instead of spinning, so that a test that sets two threads shares the cores
+# with the other worker (spinning, two such processes ran 8x slower).
+os.environ["OMP_NUM_THREADS"] = "1"
+os.environ["MKL_NUM_THREADS"] = "1"
+os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+
 # Test helpers (tests/meshes.py) are imported as plain modules.
 sys.path.insert(0, str(Path(__file__).parent))
 
+#: The CPU seconds a test marked ``slow`` without ``seconds=`` is taken to cost.
+SLOW_SECONDS = 5.0
 
-@pytest.fixture(scope="module")
-def one_torch_thread():
-    """One intra-op torch thread for a module's tests (``pytestmark =
-    pytest.mark.usefixtures("one_torch_thread")``): their tiny models and matrices gain nothing
-    from more, and on shared cores spinning worker threads made them some 30-50x slower."""
-    import torch
 
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+def _estimated_seconds(item: pytest.Item) -> float:
+    marks = list(item.iter_markers("slow"))
+    return max((float(m.kwargs.get("seconds", SLOW_SECONDS)) for m in marks), default=0.0)
+
+
+def _unit(item: pytest.Item) -> str:
+    """The unit of work an item belongs to: its xdist group, else its module."""
+    for mark in item.iter_markers("xdist_group"):
+        return "@" + str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
+    return item.nodeid.split("::", 1)[0]
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Orders the units longest first (a stable sort: each unit keeps its own order)."""
+    cost: dict[str, float] = {}
+    for item in items:
+        cost[_unit(item)] = cost.get(_unit(item), 0.0) + _estimated_seconds(item)
+    items.sort(key=lambda item: -cost[_unit(item)])
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_xdist_make_scheduler(config, log):
+    """Modules, and xdist groups across modules, as units, in collection order."""
+    from xdist.scheduler import LoadScopeScheduling
+
+    class ModuleOrGroupScheduling(LoadScopeScheduling):
+        def _split_scope(self, nodeid: str) -> str:
+            # --dist loadgroup appends "@NAME" to the node ids of grouped tests.
+            if nodeid.rfind("@") > nodeid.rfind("]"):
+                return nodeid.rsplit("@", 1)[1]
+            return nodeid.split("::", 1)[0]
+
+    config.option.loadscopereorder = False
+    return ModuleOrGroupScheduling(config, log)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """Escapes what UTF-8 cannot carry in a report's captured output: the hostile-input
+    tests log lone surrogates, and xdist sends every report to the controller as UTF-8."""
+    report.sections = [
+        (title, text.encode("utf-8", "backslashreplace").decode("utf-8"))
+        for title, text in report.sections
+    ]
 
 
 @pytest.fixture(scope="module")

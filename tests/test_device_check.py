@@ -37,6 +37,7 @@ def dry_run(tmp_path_factory) -> tuple[subprocess.CompletedProcess, dict]:
     return done, json.loads(report_file.read_text())
 
 
+@pytest.mark.slow(seconds=30)  # builds `dry_run`
 def test_the_dry_run_passes_every_step_it_can_run_here(dry_run):
     done, report = dry_run
     assert done.returncode == 0, (done.stdout + done.stderr)[-3000:]

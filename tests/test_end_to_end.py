@@ -3,7 +3,8 @@
 From the paper's template sphere, ``generate`` runs with the shipped ``offline-shapes`` model
 guiding, for a few shape-and-colour prompts, with the end-to-end settings of
 ``clipmesh.eval.judges`` (``END_TO_END_SETTINGS``: a small draft preset sized for the shipped
-models, its reasons in that module's doc), two torch threads and deterministic algorithms.
+models, its reasons in that module's doc), two torch threads and deterministic algorithms, in
+two fresh processes at once (``end_to_end_runs``).
 Two independent judges of that module then look at the results:
 
 - ``CaptionJudge``: the other shipped model, ``offline-shapes-eval``, ranks all 54
@@ -13,7 +14,8 @@ Two independent judges of that module then look at the results:
   the vocabulary, after normalising position and scale, at the best turn about the vertical
   axis.
 
-Both must pick the prompt's own answer for most prompts. About five CPU minutes on two cores.
+Both must pick the prompt's own answer for most prompts. About 13 CPU minutes: seven on two
+idle cores.
 ``python -m clipmesh.bench quality`` runs the same generation and judges on twelve other
 prompts and counts.
 """
@@ -27,8 +29,7 @@ from clipmesh.eval.judges import (
     SURFACE_POINTS,
     CaptionJudge,
     chamfer_to_primitives,
-    end_to_end_mode,
-    end_to_end_run,
+    end_to_end_runs,
     sample_surface,
     shape_distances,
     turned,
@@ -51,11 +52,12 @@ PROMPTS = {
 
 @pytest.fixture(scope="module")
 def results():
-    """prompt -> (scene, the generated object's result), one run per prompt."""
-    with end_to_end_mode():
-        return {prompt: end_to_end_run(prompt, seed) for seed, prompt in enumerate(PROMPTS)}
+    """prompt -> (scene, the generated object's result), one run per prompt (seed: its place
+    in PROMPTS), two runs at a time."""
+    return dict(zip(PROMPTS, end_to_end_runs(list(PROMPTS), processes=2), strict=True))
 
 
+@pytest.mark.slow(seconds=800)  # builds `results`: seven runs of 110 CPU seconds
 def test_the_evaluating_model_ranks_the_prompt_first(results):
     judge = CaptionJudge()
     picked = {prompt: judge.pick(scene, obj) for prompt, (scene, obj) in results.items()}

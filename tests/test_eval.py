@@ -32,9 +32,6 @@ CAPTIONS = ["a red cube.", "a blue cylinder.", "a yellow cone."]
 TINY = small_run_flags(iterations=1, batch=1)
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
 @pytest.fixture(scope="module")
 def models(tmp_path_factory):
     """Two tiny open_clip models saved as local-dir: folders: one generates, both evaluate."""

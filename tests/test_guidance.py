@@ -34,8 +34,6 @@ from clipmesh.guidance import ClipGuidance, ModelSpec, OfflineError, clip, resol
 OPENAI_B32_REPO = "timm/vit_base_patch32_clip_224.openai"
 OPENAI_B32_FILE = "open_clip_model.safetensors"
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 def smooth_images(batch: int, size: int, seed: int = 0) -> torch.Tensor:
     """[B,size,size,3] in [0, 1]: low-frequency colour fields (upsampled 4x4 noise).

@@ -28,7 +28,7 @@ from clipmesh.optim import generate, preset
 from clipmesh.scene import Scene, SceneObject, template_sphere
 from clipmesh.targets import Target
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(seconds=35)  # each test
 
 #: Iterations of each run here: enough for the shape to leave the sphere.
 ITERATIONS = 300

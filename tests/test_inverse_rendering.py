@@ -40,7 +40,7 @@ def cameras_around(n, elevation, seed):
                    fov_deg=torch.full((n,), 45.0, dtype=torch.float64))  # fmt: skip
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=40)
 def test_template_sphere_recovers_a_rounded_box():
     torch.manual_seed(0)
     target_v, target_mesh = superellipsoid()

@@ -25,8 +25,6 @@ from clipmesh.optim.state import ObjectState
 from clipmesh.render.augment import gaussian_blur
 from clipmesh.scene import Scene, SceneObject, initial_albedo
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 def centres_uv(height: int, width: int) -> np.ndarray:
     """[H,W,2] UV of the texel centres, row 0 at the top (docs/RENDERING.md)."""

@@ -20,8 +20,6 @@ from clipmesh.optim import generate
 from clipmesh.scene import Scene, SceneObject
 from clipmesh.targets import Target
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
 
 def unit(*shape: int, seed: int = 0, dtype=torch.float32) -> torch.Tensor:
     g = torch.Generator().manual_seed(seed)

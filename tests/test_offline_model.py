@@ -32,9 +32,6 @@ MIN_ACCURACY = 0.9  # issue 7
 FRESH_SEED = 777
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
 @pytest.fixture(autouse=True)
 def _offline(monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")

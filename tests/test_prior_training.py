@@ -31,9 +31,6 @@ EVAL = 64  # held-out texts sampled by the full ancestral sampler (its cost: T n
 SMALL = ["--depth", "2", "--heads", "4", "--dim-head", "16"]
 
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
 def _pairs(folder: Path, rows: int = ROWS, d: int = D, seed: int = 0) -> tuple[Path, Path]:
     rng = np.random.default_rng(seed)
     a = rng.standard_normal((d, d))
@@ -82,7 +79,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, EmbeddingPa
     return out / CHECKPOINT_FILE, EmbeddingPairs(text, image, 0.02)
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=30)  # builds `trained`
 def test_trained_prior_samples_the_conditional(trained) -> None:
     path, data = trained
     prior = DiffusionPrior.from_checkpoint(path)

@@ -28,7 +28,6 @@ from clipmesh.worker.run import Worker
 
 ROOT = Path(__file__).resolve().parents[1]
 
-pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 triggers = Triggers(ENGINE)
 

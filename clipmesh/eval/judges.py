@@ -28,15 +28,19 @@ The sphere's vertices and texture are optimized, not its normal map: at this rat
 64-texel map the normal map turns into shading noise within a few hundred iterations
 (tangent-plane normals), which the guide accepts and the judge reads as holes. Run under
 ``end_to_end_mode`` (two torch threads; the optimizer's deterministic algorithms are on by
-default) a run is the same from one time to the next; about 50 CPU seconds a prompt on two
-cores.
+default) a run is the same from one time to the next; about 110 seconds a prompt on the 2-core
+CPU. The second thread gains nothing at these sizes (178 ms an iteration on one thread, 182 on
+two): ``end_to_end_runs`` runs several prompts at once in processes of their own instead.
 """
 
 from __future__ import annotations
 
 import contextlib
 import functools
+import multiprocessing
+import os
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 import torch
@@ -57,6 +61,7 @@ __all__ = [
     "chamfer_to_primitives",
     "end_to_end_mode",
     "end_to_end_run",
+    "end_to_end_runs",
     "end_to_end_settings",
     "held_out_renders",
     "normalised",
@@ -92,7 +97,8 @@ TURNS_DEG = np.arange(0.0, 90.0, 10.0)  # about the vertical axis; the shapes re
 def end_to_end_mode(threads: int = 2) -> Iterator[None]:
     """Two torch threads inside, restored as they were after: with the optimizer's default
     deterministic algorithms (``Config.deterministic``), a run is then the same from one time
-    to the next on every machine of one kind."""
+    to the next on every machine of one kind. Results differ between thread counts (float
+    sums split differently), so the count is part of what the figures were measured with."""
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -132,6 +138,39 @@ def end_to_end_run(
     sphere.trainable = frozenset({"vertices", "texture"})
     scene = Scene([sphere], prompt, list(images), list(negatives))
     return scene, generate(scene, preset("offline", **settings, seed=seed)).objects[0]
+
+
+def _run_in_mode(prompt: str, seed: int, threads: int):
+    with end_to_end_mode(threads):
+        return end_to_end_run(prompt, seed)
+
+
+def end_to_end_runs(prompts: Sequence[str], processes: int = 1, threads: int = 2) -> list:
+    """``end_to_end_run(prompts[i], seed=i)`` under ``end_to_end_mode(threads)`` for every
+    prompt, in order: [(scene, ObjectResult)], the same results as one at a time. With
+    ``processes`` > 1 that many fresh (spawned) processes share the runs. Several
+    multi-threaded processes share cores well only where OpenMP's idle threads sleep instead
+    of spinning, so the processes start with ``OMP_WAIT_POLICY=PASSIVE`` (two runs of two
+    threads at once took 173 ms an iteration each with it, 1444 ms without, on 2 cores); the
+    policy changes no result."""
+    if processes <= 1:
+        return [_run_in_mode(prompt, seed, threads) for seed, prompt in enumerate(prompts)]
+    context = multiprocessing.get_context("spawn")
+    # The processes start inside the block and take the environment as it is then.
+    policy = os.environ.get("OMP_WAIT_POLICY")
+    os.environ["OMP_WAIT_POLICY"] = "PASSIVE"
+    try:
+        with ProcessPoolExecutor(min(processes, len(prompts)), mp_context=context) as pool:
+            runs = [
+                pool.submit(_run_in_mode, prompt, seed, threads)
+                for seed, prompt in enumerate(prompts)
+            ]
+            return [run.result() for run in runs]
+    finally:
+        if policy is None:
+            os.environ.pop("OMP_WAIT_POLICY")
+        else:
+            os.environ["OMP_WAIT_POLICY"] = policy
 
 
 def primitive_image(
