@@ -60,7 +60,7 @@ test: $(STAMP) $(STAMP42) $(GLTF_STAMP)
 	@start=$$(date +%s); \
 	$(PY) -m ruff check . || { echo "make test: ruff failed"; exit 1; }; \
 	$(MAKE) --no-print-directory test-blender42 >$(BLENDER42_LOG) 2>&1 & blender42=$$!; \
-	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadgroup; main=$$?; \
+	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadscope --no-loadscope-reorder; main=$$?; \
 	wait $$blender42; b42=$$?; \
 	echo "==== Blender 4.2 suite (make test-blender42) ===="; cat $(BLENDER42_LOG); \
 	echo "make test: $$(( $$(date +%s) - start )) s; main suite exit $$main, Blender 4.2 suite exit $$b42"; \

@@ -8,12 +8,11 @@ busy process spinning worker threads made small tests some 30-50x slower. A test
 results were measured on two threads (the end-to-end runs, the pinned results, bit-identical
 runs) sets that count itself, so its results are what they were.
 
-Scheduling (``pytest_xdist_make_scheduler``): a test module is one unit of work, so that its
-module-scoped fixtures are built once; tests marked ``xdist_group(NAME)`` form one unit
-across modules, run one after another on one worker (the tests whose timing must not compete
-with each other). Units start longest first, by the CPU seconds their ``slow(seconds=...)``
-marks estimate (``pytest_collection_modifyitems``): the longest job starts at once and the
-short ones fill in behind it. An estimate only orders the work; it checks nothing.
+Scheduling: ``--dist loadscope`` makes each test module one unit of work on one worker, so
+that its module-scoped fixtures are built once, and ``--no-loadscope-reorder`` hands the
+modules out in collection order, which ``pytest_collection_modifyitems`` makes longest first,
+by the CPU seconds their ``slow(seconds=...)`` marks estimate: the longest job starts at once
+and the short ones fill in behind it. An estimate only orders the work; it checks nothing.
 """
 
 import os
@@ -41,35 +40,13 @@ def _estimated_seconds(item: pytest.Item) -> float:
     return max((float(m.kwargs.get("seconds", SLOW_SECONDS)) for m in marks), default=0.0)
 
 
-def _unit(item: pytest.Item) -> str:
-    """The unit of work an item belongs to: its xdist group, else its module."""
-    for mark in item.iter_markers("xdist_group"):
-        return "@" + str(mark.args[0] if mark.args else mark.kwargs.get("name", "default"))
-    return item.nodeid.split("::", 1)[0]
-
-
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Orders the units longest first (a stable sort: each unit keeps its own order)."""
+    """Orders the modules longest first (a stable sort: each module keeps its own order)."""
     cost: dict[str, float] = {}
     for item in items:
-        cost[_unit(item)] = cost.get(_unit(item), 0.0) + _estimated_seconds(item)
-    items.sort(key=lambda item: -cost[_unit(item)])
-
-
-@pytest.hookimpl(optionalhook=True)
-def pytest_xdist_make_scheduler(config, log):
-    """Modules, and xdist groups across modules, as units, in collection order."""
-    from xdist.scheduler import LoadScopeScheduling
-
-    class ModuleOrGroupScheduling(LoadScopeScheduling):
-        def _split_scope(self, nodeid: str) -> str:
-            # --dist loadgroup appends "@NAME" to the node ids of grouped tests.
-            if nodeid.rfind("@") > nodeid.rfind("]"):
-                return nodeid.rsplit("@", 1)[1]
-            return nodeid.split("::", 1)[0]
-
-    config.option.loadscopereorder = False
-    return ModuleOrGroupScheduling(config, log)
+        module = item.nodeid.split("::", 1)[0]
+        cost[module] = cost.get(module, 0.0) + _estimated_seconds(item)
+    items.sort(key=lambda item: -cost[item.nodeid.split("::", 1)[0]])
 
 
 @pytest.hookimpl(tryfirst=True)

@@ -1,6 +1,10 @@
 """Inverse rendering: recover a textured target from its renders by optimizing the template
 sphere's limit-surface control mesh and texture through the renderer (gradients through
-rasterize, interpolate, texture, shading and the antialiased silhouettes)."""
+rasterize, interpolate, texture, shading and the antialiased silhouettes).
+
+The property: the geometry comes 5x closer to the target (chamfer) and the held-out views
+reach 25 dB. 64^2 renders show it as 96^2 did (6.3x and 25.7 dB against 6.4x and 26.6 dB, one
+torch thread) in two thirds of the time."""
 
 import math
 
@@ -13,7 +17,7 @@ from clipmesh.geometry import LimitSurface, uv_sphere
 from clipmesh.render.camera import Cameras, look_at, orbit_eye, perspective
 from clipmesh.render.renderer import RenderMesh, render
 
-RES = 96
+RES = 64
 ITERATIONS = 200
 
 

@@ -1,7 +1,7 @@
 """Where the suite's time goes: pytest's ``--durations=0`` lines, summed by module.
 
-    .venv/bin/python -m pytest --durations=0 -n 2 --dist loadgroup | tee /tmp/suite.log
-    .venv/bin/python tools/suite_durations.py /tmp/suite.log --top 20
+    .venv/bin/python -m pytest -n 2 --dist loadscope --no-loadscope-reorder --durations=0 >log
+    .venv/bin/python tools/suite_durations.py log --top 20
 
 Prints, as JSON, the seconds of every phase line (setup is where module fixtures are built:
 the first test of a module that uses one carries its cost), their sum, the sum per module,

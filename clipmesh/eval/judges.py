@@ -145,16 +145,14 @@ def _run_in_mode(prompt: str, seed: int, threads: int):
         return end_to_end_run(prompt, seed)
 
 
-def end_to_end_runs(prompts: Sequence[str], processes: int = 1, threads: int = 2) -> list:
+def end_to_end_runs(prompts: Sequence[str], processes: int = 2, threads: int = 2) -> list:
     """``end_to_end_run(prompts[i], seed=i)`` under ``end_to_end_mode(threads)`` for every
-    prompt, in order: [(scene, ObjectResult)], the same results as one at a time. With
-    ``processes`` > 1 that many fresh (spawned) processes share the runs. Several
+    prompt, in order: [(scene, ObjectResult)], the same results as one at a time in this
+    process. ``processes`` fresh (spawned) processes share the runs. Several
     multi-threaded processes share cores well only where OpenMP's idle threads sleep instead
     of spinning, so the processes start with ``OMP_WAIT_POLICY=PASSIVE`` (two runs of two
     threads at once took 173 ms an iteration each with it, 1444 ms without, on 2 cores); the
     policy changes no result."""
-    if processes <= 1:
-        return [_run_in_mode(prompt, seed, threads) for seed, prompt in enumerate(prompts)]
     context = multiprocessing.get_context("spawn")
     # The processes start inside the block and take the environment as it is then.
     policy = os.environ.get("OMP_WAIT_POLICY")
