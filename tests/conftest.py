@@ -2,9 +2,10 @@
 
 ``make test`` runs the suite on two pytest-xdist workers, one per core of the 2-core machines
 it is sized for. Each worker, and every Python a test starts (workers, CLIs, headless
-scripts), runs torch on one thread: at the tests' sizes a second thread gains nothing (the
-end-to-end run's iteration takes 178 ms on one thread and 182 ms on two), and beside another
-busy process spinning worker threads made small tests some 30-50x slower. A test whose
+scripts), runs torch on one thread: with both workers busy a second thread has no core of its
+own, at the end-to-end run's sizes it gains nothing even alone (178 ms an iteration on one
+thread, 182 ms on two), and beside another busy process spinning worker threads made small
+tests some 30-50x slower. A test whose
 results were measured on two threads (the end-to-end runs, the pinned results, bit-identical
 runs) sets that count itself, so its results are what they were.
 
