@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-from .raster import Fragments, _screen, pixel_coordinates
+from .raster import Fragments, _screen, gather_corners, pixel_coordinates
 
 __all__ = ["antialias", "edge_neighbours"]
 
@@ -137,15 +137,13 @@ def _blend(
     view = view.long()
     _, oy, ox = (c.to(screen.dtype) for c in pixel_coordinates(o, height, width))
     verts = tris[tri]  # [n,3]
-    pos = screen[view[:, None], verts][..., :2]  # [n,3 corners,2], differentiable
+    pos = gather_corners(screen, verts, view)[..., :2]  # [n,3 corners,2], differentiable
     a, b = pos, pos.roll(-1, dims=1)  # edge k: corner k -> k+1
     orient = facing[view, tri][:, None]
+    (ax, ay), (bx, by) = a.unbind(-1), b.unbind(-1)  # [n,3] each: one backward, no zero fills
 
     def edge_at(x, y):
-        return orient * (
-            (b[..., 0] - a[..., 0]) * (y[:, None] - a[..., 1])
-            - (b[..., 1] - a[..., 1]) * (x[:, None] - a[..., 0])
-        )
+        return orient * ((bx - ax) * (y[:, None] - ay) - (by - ay) * (x[:, None] - ax))
 
     es, eo = edge_at(sx, sy), edge_at(ox, oy)  # [n,3], positive inside
     with torch.no_grad():
@@ -171,4 +169,4 @@ def _blend(
     target = torch.where(near, s, o)
     source = torch.where(near, o, s)
     weight = torch.where(found, torch.where(near, 0.5 - t, t - 0.5), torch.zeros_like(t))
-    return (flat[source] - flat[target]) * weight[:, None], target
+    return (flat.index_select(0, source) - flat.index_select(0, target)) * weight[:, None], target

@@ -22,6 +22,7 @@ import torch
 __all__ = [
     "Fragments",
     "depth_peel",
+    "gather_corners",
     "interpolate",
     "interpolate_derivatives",
     "pixel_coordinates",
@@ -32,6 +33,10 @@ __all__ = [
 # Candidates (triangle, pixel) tested at once; bounds the temporary memory of one chunk
 # (about 60 bytes each) independently of the number of views.
 MAX_CANDIDATES = 1 << 22
+# log2 of the smallest candidate block side. Triangles a few pixels wide would otherwise
+# spread over a dozen block shapes (1x1, 1x2, 2x1, ...), each one more pass of the test's
+# two dozen tensor operations; below 4x4 a pass costs more than the candidates it saves.
+MIN_BLOCK_LOG2 = 2
 _NO_KEY = torch.iinfo(torch.int64).max
 
 
@@ -77,6 +82,23 @@ class Fragments:
         b, h, w = self.shape
         dense = values.new_full((b * h * w, values.shape[-1]), fill)
         return dense.index_copy(0, self.pixel, values).view(b, h, w, -1)
+
+
+def gather_corners(
+    table: torch.Tensor, corners: torch.Tensor, view: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Rows of ``table`` at triangle corners: [N,3,C] for ``corners`` [N,3] indexing rows of
+    ``table`` [V,C], or of its ``view`` [N]-th slice when ``table`` is [B,V,C].
+
+    One ``index_select`` on the flattened table: the same values as advanced indexing
+    (``table[view[:, None], corners]``), with a backward of one ``index_add`` (advanced
+    indexing's runs a sort under deterministic algorithms).
+    """
+    if table.dim() == 3:
+        corners = corners + view[:, None] * table.shape[1]
+        table = table.reshape(-1, table.shape[-1])
+    rows = table.index_select(0, corners.reshape(-1))
+    return rows.view(*corners.shape, table.shape[-1])
 
 
 def _ordered_bits(depth: torch.Tensor) -> torch.Tensor:
@@ -204,9 +226,9 @@ def _covering_candidates(
     Returns flat pixel indices [M] and keys [M] (ordered depth bits << 32 | triangle id).
 
     Pairs (view, triangle) are grouped by the size of their bounding box, rounded up to
-    powers of two; within a group each pair tests a dense block of candidate pixels, so the
-    per-pair coefficients broadcast instead of being gathered per candidate (the memory
-    traffic that dominates on a CPU).
+    powers of two of at least 2**MIN_BLOCK_LOG2; within a group each pair tests a dense block
+    of candidate pixels, so the per-pair coefficients broadcast instead of being gathered per
+    candidate (the memory traffic that dominates on a CPU).
     """
     n_tris, device = tris.shape[0], clip.device
     setup = _triangle_setup(clip, tris, height, width)
@@ -216,7 +238,8 @@ def _covering_candidates(
         empty = torch.zeros(0, dtype=torch.int64, device=device)
         return empty, empty
     packed = setup.packed[pairs]
-    group = _ceil_log2(packed[:, 15].long()) * 32 + _ceil_log2(packed[:, 14].long())
+    rows_log2 = _ceil_log2(packed[:, 15].long()).clamp_min(MIN_BLOCK_LOG2)
+    group = rows_log2 * 32 + _ceil_log2(packed[:, 14].long()).clamp_min(MIN_BLOCK_LOG2)
     order = torch.argsort(group)
     group_ids, group_sizes = torch.unique_consecutive(group[order], return_counts=True)
     start = 0
@@ -370,12 +393,12 @@ def _barycentrics(
     x = (2.0 * (col.to(clip.dtype) + shift[0]) + 1.0) / width - 1.0
     y = 1.0 - (2.0 * (row.to(clip.dtype) + shift[1]) + 1.0) / height
     verts = tris[triangle]  # [N,3]
-    c = clip[view[:, None], verts]  # [N,3,4]
-    a = c[..., 0] - x[:, None] * c[..., 3]
-    b = c[..., 1] - y[:, None] * c[..., 3]
+    cx, cy, cz, cw = gather_corners(clip, verts, view).unbind(-1)  # [N,3] each
+    a = cx - x[:, None] * cw
+    b = cy - y[:, None] * cw
     lam = torch.linalg.cross(a, b, dim=-1)
     lam = lam / lam.sum(dim=-1, keepdim=True)
-    depth = (lam * c[..., 2]).sum(-1) / (lam * c[..., 3]).sum(-1)
+    depth = (lam * cz).sum(-1) / (lam * cw).sum(-1)
     return lam[:, :2], depth
 
 
@@ -391,17 +414,21 @@ def interpolate(
     Differentiable in ``attr`` and, through the barycentrics, in the clip positions.
     """
     corners = tris.to(device=attr.device, dtype=torch.int64)[frags.triangle]  # [N,3]
-    if attr.dim() == 3:
-        values = attr[frags.view[:, None], corners]  # [N,3,C]
-    else:
-        values = attr[corners]
-    return _combine(values, frags.bary)
+    view = frags.view if attr.dim() == 3 else None
+    return _combine(gather_corners(attr, corners, view), frags.bary)
 
 
 def _combine(values: torch.Tensor, bary: torch.Tensor) -> torch.Tensor:
-    """sum_i l_i values_i for corner values [N,3,C] and barycentrics (u, v) [N,2]."""
-    u, v = bary[:, 0:1], bary[:, 1:2]
-    return values[:, 2] + u * (values[:, 0] - values[:, 2]) + v * (values[:, 1] - values[:, 2])
+    """sum_i l_i values_i for corner values [N,3,C] and barycentrics (u, v) [N,2].
+
+    Barycentrics and corners 0 and 1 are taken apart with ``split``/``unbind`` (a backward of
+    one concatenation each) rather than by indexing (a zero-filled full-size gradient per
+    index). Corner 2 is indexed at each of its three uses: its three gradients then add up in
+    the order their indexing did, which is part of the pinned results.
+    """
+    u, v = bary.split(1, dim=1)
+    v0, v1, _ = values.unbind(1)
+    return values[:, 2] + u * (v0 - values[:, 2]) + v * (v1 - values[:, 2])
 
 
 def interpolate_derivatives(

@@ -156,6 +156,8 @@ class _TextureLookup:
         self.boundary, self.filter = boundary, filter
         self.mipmapped = filter == "linear-mipmap-linear"
         self.pyramids: dict[tuple[str, int], list[Tensor]] = {}
+        # The UV footprints of the last fragments looked up: every map of a layer shares them.
+        self._footprint: tuple[Fragments, Tensor] | None = None
 
     def __call__(self, name: str, frags: Fragments, uv: Tensor, default: Tensor) -> Tensor:
         """Samples [N,C] of map ``name``; ``default`` [C] where a material has no such map."""
@@ -179,9 +181,7 @@ class _TextureLookup:
             return texture(tex, uv[chosen], filter=self.filter, boundary=self.boundary)
         if (name, index) not in self.pyramids:
             self.pyramids[name, index] = build_mipmaps(tex)
-        uv_da = interpolate_derivatives(
-            self.mesh.uvs, frags, self.mesh.uv_faces, self.clip, self.tris
-        )[chosen]
+        uv_da = self._derivatives(frags)[chosen]
         return texture(
             tex,
             uv[chosen],
@@ -190,6 +190,16 @@ class _TextureLookup:
             boundary=self.boundary,
             mip=self.pyramids[name, index],
         )
+
+    def _derivatives(self, frags: Fragments) -> Tensor:
+        """[N,4] UV derivatives of ``frags`` (``interpolate_derivatives``), computed once for
+        all the maps sampled at them."""
+        if self._footprint is None or self._footprint[0] is not frags:
+            uv_da = interpolate_derivatives(
+                self.mesh.uvs, frags, self.mesh.uv_faces, self.clip, self.tris
+            )
+            self._footprint = (frags, uv_da)
+        return self._footprint[1]
 
 
 #: Tangent-space "no change" colour of a missing normal map.

@@ -48,11 +48,13 @@ def _dot(a: Tensor, b: Tensor) -> Tensor:
     """Dot product over the last dimension (size 3), keeping it: [...,3] x [...,3] -> [...,1].
 
     Written as two ``addcmul`` on channel views: one output allocation and no [...,3] product
-    temporary, unlike ``(a * b).sum(-1, keepdim=True)``. Broadcasts like ``a * b``.
+    temporary, unlike ``(a * b).sum(-1, keepdim=True)``. Broadcasts like ``a * b``. The views
+    come from one ``split`` each, whose backward is one concatenation, where three slices would
+    each zero-fill a full-size gradient.
     """
-    out = a[..., 0:1] * b[..., 0:1]
-    out = torch.addcmul(out, a[..., 1:2], b[..., 1:2])
-    return torch.addcmul(out, a[..., 2:3], b[..., 2:3])
+    a0, a1, a2 = a.split(1, dim=-1)
+    b0, b1, b2 = b.split(1, dim=-1)
+    return torch.addcmul(torch.addcmul(a0 * b0, a1, b1), a2, b2)
 
 
 def _cross(a: Tensor, b: Tensor) -> Tensor:
