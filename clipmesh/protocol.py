@@ -8,7 +8,7 @@ Wire format of one frame::
 
     uint32 little-endian   header length H (bytes)
     H bytes                UTF-8 JSON object:
-                           {"v": 2, "type": "<message type>", ...fields...,
+                           {"v": 3, "type": "<message type>", ...fields...,
                             "arrays": [{"name": str, "dtype": str, "shape": [int, ...],
                                         "nbytes": int}, ...]}
     sum(nbytes) bytes      the raw bytes of each listed array, in the listed order,
@@ -59,7 +59,7 @@ __all__ = [
 ]
 
 #: Bumped on any incompatible change to the frame or to a message's fields.
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 
 #: Default limits. A reader may pass its own; they exist so that a corrupt or hostile length
 #: field cannot make the other side allocate gigabytes before anything is validated.

@@ -14,7 +14,9 @@ from .geometry import MeshError, icosphere, uv_sphere, validate_mesh
 from .targets import Target, check_targets
 
 __all__ = [
+    "MAX_COORDINATE",
     "MAX_LEVEL",
+    "MIN_EXTENT",
     "TRAINABLE",
     "Scene",
     "SceneObject",
@@ -33,6 +35,17 @@ INITIAL_ALPHA = 0.85
 
 #: Condition number above which an object's transform counts as singular (a zero scale).
 MAX_CONDITION = 1e10
+
+#: Largest coordinate of a vertex, in object and in world space (10,000 km in metres): far past
+#: any scene, and small enough that its squares and the renderer's float32 stay finite.
+MAX_COORDINATE = 1e7
+
+#: Smallest world-space extent (longest side of the bounding box of its face vertices) of an
+#: object that is optimized: the views are framed on it, and a point has no size to frame.
+MIN_EXTENT = 1e-6
+
+#: Longest name of an object (Blender's own stop at 63 bytes).
+MAX_NAME = 1024
 
 #: Largest limit-surface level of one object. Blender's own property stops at 3; each level
 #: quadruples the rendered triangles, so a larger one would only exhaust the worker.
@@ -87,6 +100,9 @@ class SceneObject:
             MeshError: for the mesh or its UVs; ValueError: for anything else; both name the
                 object.
         """
+        if not isinstance(self.name, str) or not 0 < len(self.name) <= MAX_NAME:
+            raise ValueError(f"an object's name must be 1 to {MAX_NAME} characters, got "
+                             f"{_shown(self.name)}")  # fmt: skip
         try:
             self._validate()
         except MeshError as error:
@@ -95,21 +111,33 @@ class SceneObject:
             raise ValueError(f"object {self.name!r}: {error}") from None
 
     def _validate(self) -> None:
-        self.vertices = np.asarray(self.vertices, dtype=np.float64)
-        self.faces = np.asarray(self.faces, dtype=np.int64)
+        self.vertices = _array(self.vertices, np.float64, "vertices")
+        self.faces = _array(self.faces, np.int64, "faces")
         validate_mesh(self.vertices, self.faces)
+        if not isinstance(self.trainable, set | frozenset | list | tuple) or not all(
+            isinstance(part, str) for part in self.trainable
+        ):
+            raise ValueError(f"trainable must be a set of part names, got {_shown(self.trainable)}")
         self.trainable = frozenset(self.trainable)
         unknown = self.trainable - TRAINABLE
         if unknown:
             raise ValueError(
                 f"unknown trainable parts {sorted(unknown)}; choose from {sorted(TRAINABLE)}"
             )
-        self.transform = np.asarray(self.transform, dtype=np.float64)
+        self.transform = _array(self.transform, np.float64, "transform")
         if self.transform.shape != (4, 4) or not np.isfinite(self.transform).all():
             raise ValueError("transform must be a finite 4x4 matrix")
         if np.linalg.cond(self.transform[:3, :3]) > MAX_CONDITION:
             # Flat in world space: no normals to shade, no area for the guidance to see.
             raise ValueError("its transform is singular (a zero scale?); fix or apply its scale")
+        for space, points in (("", self.vertices), (" in world space", self.world_vertices())):
+            beyond = np.flatnonzero((np.abs(points) > MAX_COORDINATE).any(axis=1))
+            if len(beyond):
+                raise ValueError(
+                    f"vertex {beyond[0]} lies beyond {MAX_COORDINATE:g} from the origin{space} "
+                    f"({', '.join(f'{x:g}' for x in points[beyond[0]])}); move it or apply a "
+                    "smaller scale"
+                )
         if (self.uvs is None) != (self.uv_faces is None):
             raise MeshError("UVs need both uvs and uv_faces")
         if self.uvs is not None:
@@ -126,12 +154,24 @@ class SceneObject:
             )
         if self.prompt is not None and not isinstance(self.prompt, str):
             raise ValueError("its prompt must be a string or None")
+        for what in ("images", "negatives"):
+            if not isinstance(getattr(self, what), list | tuple):
+                raise ValueError(f"its {what} must be a list of Targets, got "
+                                 f"{_shown(getattr(self, what))}")  # fmt: skip
         self.images, self.negatives = list(self.images), list(self.negatives)
         check_targets(self.images, self.negatives)
+        if not self.frozen:
+            used = self.world_vertices()[self.face_vertex_mask()]
+            extent = float((used.max(0) - used.min(0)).max())
+            if extent < MIN_EXTENT:
+                raise ValueError(
+                    f"its faces have no size to frame: their vertices span {extent:g} in world "
+                    f"space, below the {MIN_EXTENT:g} needed (all at one point?)"
+                )
 
     def _validate_uvs(self) -> None:
-        self.uvs = np.asarray(self.uvs, dtype=np.float64)
-        self.uv_faces = np.asarray(self.uv_faces, dtype=np.int64)
+        self.uvs = _array(self.uvs, np.float64, "uvs")
+        self.uv_faces = _array(self.uv_faces, np.int64, "uv_faces")
         if self.uvs.ndim != 2 or self.uvs.shape[1] != 2:
             raise MeshError(f"uvs must be a [T,2] array, got shape {self.uvs.shape}")
         if self.uv_faces.shape != self.faces.shape:
@@ -155,6 +195,14 @@ class SceneObject:
     def world_vertices(self) -> np.ndarray:
         """[n,3] control vertices in world coordinates."""
         return self.vertices @ self.transform[:3, :3].T + self.transform[:3, 3]
+
+    def face_vertex_mask(self) -> np.ndarray:
+        """[n] bool: the vertices some face uses. Only they render, so only they size the
+        object's unit frame and the cameras' framing; loose vertices (common in Blender
+        meshes) ride along where they are."""
+        mask = np.zeros(len(self.vertices), dtype=bool)
+        mask[self.faces.reshape(-1)] = True
+        return mask
 
 
 @dataclass
@@ -189,11 +237,11 @@ class Scene:
 
     def bounding_sphere(self, include_frozen: bool = False) -> tuple[np.ndarray, float]:
         """Centre [3] and radius of the sphere around the world-space bounding box of the
-        optimized objects (the cameras frame what is generated, as the reference's keep
-        unit-object distances whatever else its scene holds: a large frozen floor must not
-        shrink the object to a few pixels), or of all objects."""
+        optimized objects' face vertices (the cameras frame what is generated, as the
+        reference's keep unit-object distances whatever else its scene holds: a large frozen
+        floor must not shrink the object to a few pixels), or of all objects'."""
         chosen = [o for o in self.objects if include_frozen or not o.frozen]
-        points = np.vstack([o.world_vertices() for o in chosen])
+        points = np.vstack([o.world_vertices()[o.face_vertex_mask()] for o in chosen])
         low, high = points.min(0), points.max(0)
         centre = (low + high) / 2
         return centre, float(np.linalg.norm(points - centre, axis=1).max())
@@ -242,11 +290,33 @@ def plain_color(
     return albedo, uvs, uv_faces
 
 
+def _shown(value: object) -> str:
+    """``value`` for a message: its repr, cut to 60 characters."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _array(value: object, dtype: type | None, what: str) -> np.ndarray:
+    """``value`` as a numeric array of ``dtype`` (None: its own); ValueError naming ``what``
+    for anything that is not numbers (a string, a dict, ragged lists), or integers for
+    integers."""
+    if isinstance(value, str | bytes | dict | set | frozenset) or value is None:
+        raise ValueError(f"{what} must be a numeric array, got {_shown(value)}")
+    try:
+        array = np.asarray(value)
+        if array.dtype.kind not in "biuf" or (dtype is np.int64 and array.dtype.kind == "f"):
+            raise TypeError(array.dtype)
+        return array if dtype is None else array.astype(dtype)
+    except (TypeError, ValueError, OverflowError):
+        kind = "an integer" if dtype is np.int64 else "a numeric"
+        raise ValueError(f"{what} must be {kind} array, got {_shown(value)}") from None
+
+
 def _map(image: np.ndarray | None, channels: int, what: str) -> np.ndarray | None:
     """A map as a [H,W,channels] array with finite values, or None."""
     if image is None:
         return None
-    image = np.asarray(image)
+    image = _array(image, None, what)
     if image.ndim != 3 or image.shape[2] != channels or 0 in image.shape:
         raise ValueError(f"{what} must be an [H,W,{channels}] image, got shape {image.shape}")
     if not np.isfinite(image).all():

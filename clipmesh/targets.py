@@ -16,7 +16,6 @@ the same way, once, before it travels:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -25,6 +24,7 @@ import numpy as np
 __all__ = [
     "MAX_IMAGE_SIDE",
     "MAX_TARGETS",
+    "MAX_WEIGHT",
     "Target",
     "check_targets",
     "parse_weighted",
@@ -41,6 +41,10 @@ MAX_IMAGE_SIDE = 1024
 #: negative a term per view.
 MAX_TARGETS = 16
 
+#: Largest weight of a target, against the prompt's 1: an image a thousand times the prompt
+#: already guides alone, and a larger weight only brings the loss nearer overflow.
+MAX_WEIGHT = 1e3
+
 
 @dataclass(eq=False)
 class Target:
@@ -50,13 +54,13 @@ class Target:
         text: a prompt, or None for an image.
         image: [H,W,3] float32 sRGB-encoded RGB in [0, 1], row 0 at the top, sides at most
             :data:`MAX_IMAGE_SIDE` (:func:`prepare_image` makes one from anything), or None.
-        weight: a finite number > 0: a positive image's share of the pull beside the prompt
+        weight: a number in (0, MAX_WEIGHT]: a positive image's share of the pull beside the prompt
             (weight 1), or a negative's strength.
         label: where it came from, for messages (a file name, a Blender image's name).
 
     Raises:
         ValueError: for both or neither of text and image, an empty text, a bad image or a
-            weight that is not a finite positive number.
+            weight outside (0, MAX_WEIGHT].
     """
 
     text: str | None = None
@@ -72,7 +76,8 @@ class Target:
             raise ValueError(f"target{name}: the text is empty")
         if not _is_weight(self.weight):
             raise ValueError(
-                f"target{name}: the weight must be a finite number above 0, got {self.weight!r}"
+                f"target{name}: the weight must be a finite number above 0 and at most "
+                f"{MAX_WEIGHT:g}, got {self.weight!r}"
             )
         self.weight = float(self.weight)
         if self.image is not None:
@@ -93,7 +98,7 @@ class Target:
 def _is_weight(value: object) -> bool:
     if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
         return False
-    return math.isfinite(float(value)) and float(value) > 0
+    return 0 < float(value) <= MAX_WEIGHT
 
 
 def _checked_image(image: np.ndarray, name: str) -> np.ndarray:
@@ -221,8 +226,8 @@ def parse_weighted(spec: str, what: str = "value") -> tuple[str, float]:
     spec is the value (a Windows path ``C:\\art.png``, a prompt ``style: baroque``).
 
     Raises:
-        ValueError: for a weight that reads as a number but is not finite or not above 0, or
-            an empty value.
+        ValueError: for a weight that reads as a number outside (0, MAX_WEIGHT], or an empty
+            value.
     """
     value, weight = spec, 1.0
     head, sep, tail = spec.rpartition(":")
@@ -233,9 +238,10 @@ def parse_weighted(spec: str, what: str = "value") -> tuple[str, float]:
             weight = 1.0
         else:
             value = head
-            if not math.isfinite(weight) or weight <= 0:
+            if not _is_weight(weight):
                 raise ValueError(
-                    f"{what} {spec!r}: the weight {tail!r} is not a finite number above 0"
+                    f"{what} {spec!r}: the weight {tail!r} is not a finite number above 0 and "
+                    f"at most {MAX_WEIGHT:g}"
                 )
     if not value.strip():
         raise ValueError(f"{what} {spec!r} is empty")

@@ -64,8 +64,8 @@ class CLIPMESH_AddonPreferences(bpy.types.AddonPreferences):
     hang_timeout: IntProperty(
         name="Worker Timeout",
         description=(
-            "Seconds without a sign of life after which a running worker counts as hung and is "
-            "ended (the result so far stays)"
+            "Seconds without a sign of life or of progress after which a running worker counts "
+            "as hung and is ended (the result so far stays)"
         ),
         default=int(DEFAULT_HANG_TIMEOUT_S),
         min=5,

@@ -19,8 +19,8 @@ from bpy.props import (
     StringProperty,
 )
 
-from ..clipmesh.optim.config import PRESETS, Config
-from ..clipmesh.targets import MAX_TARGETS
+from ..clipmesh.optim.config import FIELD_RULES, PRESETS, Config
+from ..clipmesh.targets import MAX_TARGETS, MAX_WEIGHT
 
 # The engine's presets (clipmesh/optim/config.py); choosing one fills in the schedule fields,
 # the camera framing and the CLIP model.
@@ -82,7 +82,20 @@ ROLE_ITEMS = [
 
 # A target's weight: above 0 (the engine refuses 0: a target that does nothing is a row to
 # remove), 1 as strong as the prompt; beyond a few, one target drowns out the rest.
-_WEIGHT = {"default": 1.0, "min": 0.01, "soft_min": 0.1, "soft_max": 5.0, "step": 10}
+def _setting(field: str, **options):
+    """An IntProperty for the Config field ``field``, its maximum the engine's own bound
+    (``FIELD_RULES``): the panel never offers what the worker would refuse."""
+    return IntProperty(max=int(FIELD_RULES[field].high), **options)
+
+
+_WEIGHT = {
+    "default": 1.0,
+    "min": 0.01,
+    "max": MAX_WEIGHT,
+    "soft_min": 0.1,
+    "soft_max": 5.0,
+    "step": 10,
+}
 
 
 class CLIPMESH_PG_image_target(bpy.types.PropertyGroup):
@@ -158,14 +171,18 @@ class CLIPMESH_PG_settings(_Guidance, bpy.types.PropertyGroup):
         default="draft",
         update=_apply_preset,
     )
-    iterations: IntProperty(name="Iterations", default=300, min=1, soft_max=10000)
-    batch: IntProperty(name="Views", description="Views rendered per iteration", default=4, min=1)
-    render_res: IntProperty(
-        name="Render Size", description="Side of each view in pixels", default=224, min=32
+    iterations: _setting("iterations", name="Iterations", default=300, min=1, soft_max=10000)
+    batch: _setting(
+        "batch", name="Views", description="Views rendered per iteration", default=4, min=1
     )
-    texture_res: IntProperty(
-        name="Texture Size", description="Side of the generated maps in pixels", default=256, min=8
-    )
+    render_res: _setting(
+        "render_res", name="Render Size", description="Side of each view in pixels", default=224,
+        min=32,
+    )  # fmt: skip
+    texture_res: _setting(
+        "texture_res", name="Texture Size", description="Side of the generated maps in pixels",
+        default=256, min=8,
+    )  # fmt: skip
     camera_distance: FloatVectorProperty(
         name="Camera Distance",
         description="Range of the views' distances (min, max), in radii of the optimized "

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
+from ..clipmesh import liveness
 from ..clipmesh.protocol import Message, ProtocolError
 from ..clipmesh.worker import messages
 from ..clipmesh.worker.process import StreamEnd, WorkerFault, WorkerProcess
@@ -48,6 +49,8 @@ STOP_GRACE_S = 10.0
 _EXIT_WAIT_S = 1.0
 #: Error kinds the worker reports whose message says it all: no log lines added.
 _SELF_EXPLAINED = frozenset({"input", "setup", "offline", "memory"})
+#: Frames that only the worker's main thread sends: each is work done, as a moved mark is.
+_WORK = frozenset({"topology", "update", "progress"})
 
 
 def exit_status(code: int | None) -> str:
@@ -128,8 +131,12 @@ class Session:
     stop_requested: bool = False
     hang_timeout_s: float = DEFAULT_HANG_TIMEOUT_S
     stop_grace_s: float = STOP_GRACE_S
-    # time.monotonic() of the last frame from the worker (its heartbeat comes every few s).
+    # time.monotonic() of the last frame from the worker (its heartbeat comes every second).
     heard_at: float = field(default_factory=time.monotonic)
+    # The worker's latest progress mark (its heartbeat carries it), and the time.monotonic()
+    # it last moved at: a new mark, or a frame only the worker's main thread sends (_WORK).
+    mark: liveness.Mark | None = None
+    moved_at: float = field(default_factory=time.monotonic)
     # When a Stop that the worker has not answered ends the run regardless.
     stop_deadline: float | None = None
     # The scene's Transparency setting at the start: blended alpha kept at the end, or not.
@@ -198,6 +205,8 @@ class Session:
         items = self.worker.messages(timeout)
         if items:
             self.heard_at = time.monotonic()
+        if any(isinstance(item, Message) and item.type in _WORK for item in items):
+            self.moved_at = self.heard_at
         try:
             self._apply(items)
         except Exception as error:  # the timer must go on, and the run must not look alive
@@ -233,7 +242,8 @@ class Session:
             self._apply_update(pending_update, pending_maps)
 
     def _watch(self, heard: bool) -> None:
-        """End a run whose worker died, has not answered a Stop in time, or went silent."""
+        """End a run whose worker died, has not answered a Stop in time, went silent, or
+        still beats but has not moved its progress mark (a blocked main thread)."""
         now = time.monotonic()
         if not heard and self.worker.returncode is not None:
             self._exited()
@@ -248,6 +258,11 @@ class Session:
             self._fail(
                 f"the worker stopped responding (nothing for {now - self.heard_at:.0f} s) and "
                 "was ended; the result so far stays",
+            )
+        elif now - self.moved_at > self.hang_timeout_s:
+            self._fail(
+                f"the worker made no progress for {now - self.moved_at:.0f} s (stuck while "
+                f"{liveness.describe(self.mark)}) and was ended; the result so far stays",
             )
 
     def run_blocking(self, on_status: Callable[[Status], None] | None = None) -> Status:
@@ -274,7 +289,9 @@ class Session:
         elif isinstance(item, StreamEnd):
             self._exited()
         elif item.type == "heartbeat":
-            pass  # its arrival is what counts (heard_at)
+            mark = messages.decode_heartbeat(item)
+            if mark != self.mark:
+                self.mark, self.moved_at = mark, time.monotonic()
         elif item.type == "topology":
             self._apply_topology(item)
         elif item.type == "progress":

@@ -43,9 +43,10 @@ __all__ = [
 ]
 
 
-#: Seconds of silence after which a worker counts as hung: longer than any legitimate gap
-#: between two frames, since the worker's heartbeat thread sends one every few seconds even
-#: while torch imports or a model loads from a slow disk.
+#: Seconds of silence, or of no progress, after which a worker counts as hung: longer than any
+#: legitimate gap, since the worker's heartbeat thread sends a frame every second even while
+#: torch imports or a model loads from a slow disk, and the progress mark it carries moves at
+#: every module imported, model step, downloaded chunk and iteration.
 DEFAULT_HANG_TIMEOUT_S = 60.0
 
 
@@ -60,8 +61,9 @@ class WorkerSettings:
         site_packages: the folder "Install Dependencies" installs into for this interpreter;
             used only when it exists. Empty: none.
         hang_timeout_s: seconds without a frame (the worker sends a heartbeat every
-            ``HEARTBEAT_INTERVAL_S``, also while it loads models) after which a run's worker
-            counts as hung and is ended.
+            ``HEARTBEAT_INTERVAL_S``, also while it loads models), or without its progress
+            mark moving (the heartbeat carries it), after which a run's worker counts as hung
+            and is ended.
     """
 
     python: str

@@ -93,8 +93,8 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     parser.add_argument(
         "--worker-timeout",
         type=float,
-        help="seconds without a sign of life after which the worker counts as hung and is "
-        "ended (default: the preferences', 60)",
+        help="seconds without a sign of life or of progress after which the worker counts as "
+        "hung and is ended (default: the preferences', 60)",
     )
     # Blender passes the script's own arguments after "--"; plain Python passes them directly.
     args = parser.parse_args(argv[argv.index("--") + 1 :] if "--" in argv else argv[1:])

@@ -29,6 +29,8 @@ BLENDER = "tests/blender/test_blender_readme_failures.py"
 TRIGGERED_IN = {
     "Cannot start: object 'Name': ... non-manifold ...": BLENDER,
     "Cannot start: the scene: image 'Name' has no pixels: its file '...' is missing": BLENDER,
+    "object 'Name': its faces have no size to frame ...": ENGINE,
+    "texture_res must be an integer in [1, 8192], got ...": ENGINE,
     "the worker's Python ... cannot import 'torch'": ENGINE,
     "NVIDIA driver 470.82.01 is older than the 525.60.13 that torch's CUDA 12.6 build needs: "
     "installing the CPU build": BLENDER,
@@ -41,6 +43,8 @@ TRIGGERED_IN = {
     "the worker stopped responding (nothing for ... s) and was ended; the result so far stays": (
         BLENDER
     ),
+    "the worker made no progress for ... s (stuck while ...) and was ended; the result so far "
+    "stays": BLENDER,
     "numerically unstable": ENGINE,
     "A generation is already running": BLENDER,
 }

@@ -4,6 +4,7 @@ Real child processes, this interpreter running small scripts; no bpy, no torch.
 """
 
 import json
+import logging
 import os
 import signal
 import sys
@@ -103,7 +104,7 @@ def test_stop_closes_stdin_first():
 
 
 @POSIX
-def test_stop_terminates_then_kills_a_child_that_does_not_listen():
+def test_stop_terminates_then_kills_a_child_that_does_not_listen(caplog):
     code = (
         "import signal, sys, time\n"
         "signal.signal(signal.SIGTERM, signal.SIG_IGN)\n"
@@ -116,10 +117,22 @@ def test_stop_terminates_then_kills_a_child_that_does_not_listen():
         assert time.monotonic() < deadline
         time.sleep(0.02)
     started = time.monotonic()
-    assert child.stop(exit_grace=0.3, terminate_grace=0.3) == -signal.SIGKILL
+    with caplog.at_level(logging.INFO, logger="clipmesh.worker.child"):
+        assert child.stop(exit_grace=0.3, terminate_grace=0.3) == -signal.SIGKILL
     assert time.monotonic() - started < 5
     assert not is_alive(child.pid)
     child.close()
+    assert f"pid {child.pid} still runs 0.3 s after SIGTERM; killing it" in caplog.messages
+
+
+@POSIX
+def test_stop_without_grace_kills_at_once_and_says_so(caplog):
+    """A forced close (no grace) neither sends SIGTERM nor claims the child ignored one."""
+    child = ChildProcess(_python("import time; time.sleep(120)"), pipes=True)
+    with caplog.at_level(logging.INFO, logger="clipmesh.worker.child"):
+        assert child.stop(exit_grace=0.0, terminate_grace=0.0) == -signal.SIGKILL
+    child.close()
+    assert caplog.messages == [f"pid {child.pid} killed at once (given no time to finish)"]
 
 
 GRANDCHILD = """

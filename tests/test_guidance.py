@@ -7,8 +7,10 @@ hand-normalized batch, and open_clip's preprocessing transform applied to a PIL 
 
 from __future__ import annotations
 
+import http.server
 import logging
 import socket
+import threading
 import warnings
 from pathlib import Path
 
@@ -18,6 +20,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 from devices import device_params
+from huggingface_hub.file_download import http_get
 from PIL import Image
 from tiny_clip import (
     TINY_MODEL_NAME,
@@ -27,6 +30,7 @@ from tiny_clip import (
     tiny_tokenizer,
 )
 
+from clipmesh import liveness
 from clipmesh.guidance import ClipGuidance, ModelSpec, OfflineError, clip, resolve_weights
 
 # The pinned open_clip's pretrained config for ViT-B-32 / openai, written out by hand so a
@@ -362,6 +366,56 @@ def test_unreachable_hub_fails_fast_without_retries(
     assert connections == [("127.0.0.1", 9)]
     assert caught == [] and caplog.records == []
     assert "timm/vit_large_patch14_clip_224.openai" in str(error.value)
+
+
+def test_a_download_moves_the_progress_mark_with_every_chunk(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The weights' download, through huggingface_hub's own loop (its 10 MiB chunks), moves the
+    process's progress mark by the bytes so far; no bar is shown (no terminal)."""
+    size = 21 << 20  # two whole chunks and a part
+    payload = bytes(size)
+
+    class Weights(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:
+            self.send_response(200)
+            self.send_header("Content-Length", str(size))
+            self.end_headers()
+            self.wfile.write(payload)
+
+        def log_message(self, *args) -> None:
+            pass
+
+    server = http.server.HTTPServer(("127.0.0.1", 0), Weights)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    url = f"http://127.0.0.1:{server.server_port}/open_clip_model.safetensors"
+
+    def download(repo_id, filename, *, tqdm_class, **kwargs) -> str:
+        """hf_hub_download's own transfer, from the local server."""
+        target = tmp_path / filename
+        with open(target, "wb") as file:
+            http_get(url, file, expected_size=size, tqdm_class=tqdm_class)
+        return str(target)
+
+    marks = []
+    mark = liveness.mark
+
+    def recording_mark(*args) -> None:
+        mark(*args)
+        marks.append(liveness.current())
+
+    monkeypatch.setattr(liveness, "mark", recording_mark)
+    monkeypatch.setattr(clip, "get_hf_file_metadata", lambda *a, **k: None)
+    monkeypatch.setattr(clip, "hf_hub_download", download)
+    try:
+        path = clip._download_hub_file("org/repo", [OPENAI_B32_FILE], tmp_path)
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert Path(path).stat().st_size == size
+    mib = 1 << 20
+    downloading = [m.count for m in marks if m.phase == liveness.DOWNLOADING]
+    assert downloading == [0, 10 * mib, 20 * mib, 21 * mib], downloading
 
 
 def test_cached_weights_are_used_without_network(tmp_path: Path) -> None:

@@ -12,6 +12,7 @@ import struct
 import numpy as np
 import pytest
 
+from clipmesh.liveness import MAX_COUNT, MAX_PHASE_CHARS, OPTIMIZING, Mark
 from clipmesh.protocol import Message, ProtocolError, encode, read_message
 from clipmesh.scene import SceneObject
 from clipmesh.targets import MAX_IMAGE_SIDE, MAX_TARGETS, Target
@@ -27,11 +28,13 @@ from clipmesh.worker.messages import (
     StartRequest,
     decode_done,
     decode_error,
+    decode_heartbeat,
     decode_log,
     decode_progress,
     decode_start,
     decode_topology,
     decode_update,
+    encode_heartbeat,
     encode_start,
     encode_topology,
     encode_update,
@@ -72,7 +75,7 @@ def test_the_good_start_message_decodes():
 
 
 def test_the_issue_repro_frame_is_a_protocol_error():
-    header = b'{"v":2,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
+    header = b'{"v":3,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
     with pytest.raises(ProtocolError):
         decode_start(raw_start(header))
     # The same object in an otherwise complete message: refused for the object's field.
@@ -537,3 +540,39 @@ def test_decode_error_and_log():
             decode_error(wire("error", fields))
     with pytest.raises(ProtocolError, match="'level' must be a level's name"):
         decode_log(wire("log", {"level": None, "message": "hi"}))
+
+
+# --------------------------------------------------------------------------------------------
+# heartbeat
+
+
+def test_a_heartbeat_carries_the_progress_mark():
+    mark = Mark(OPTIMIZING, 12)
+    assert decode_heartbeat(wire("heartbeat", encode_heartbeat(mark))) == mark
+    edge = Mark("p" * MAX_PHASE_CHARS, MAX_COUNT)  # the bounds themselves pass
+    assert decode_heartbeat(wire("heartbeat", encode_heartbeat(edge))) == edge
+    # A field a newer sender adds is ignored.
+    assert decode_heartbeat(wire("heartbeat", {"phase": "x", "count": 0, "more": 1})).phase == "x"
+
+
+@pytest.mark.parametrize(
+    ("fields", "pattern"),
+    [
+        ({}, "heartbeat message lacks 'phase'"),
+        ({"phase": "optimizing"}, "heartbeat message lacks 'count'"),
+        ({"phase": None, "count": 1}, "'phase' must be a printable string of 1 to 64"),
+        ({"phase": 5, "count": 1}, "'phase' must be a printable string"),
+        ({"phase": "", "count": 1}, "'phase' must be a printable string"),
+        ({"phase": "p" * (MAX_PHASE_CHARS + 1), "count": 1}, "'phase' must be a printable"),
+        ({"phase": "two\nlines", "count": 1}, "'phase' must be a printable string"),
+        ({"phase": "x", "count": -1}, f"'count' must be an integer in 0..{MAX_COUNT}"),
+        ({"phase": "x", "count": MAX_COUNT + 1}, "'count' must be an integer"),
+        ({"phase": "x", "count": 1.0}, "'count' must be an integer"),
+        ({"phase": "x", "count": True}, "'count' must be an integer"),
+        ({"phase": "x", "count": "1"}, "'count' must be an integer"),
+        ({"phase": "x", "count": None}, "'count' must be an integer"),
+    ],
+)
+def test_a_malformed_heartbeat_is_a_protocol_error(fields, pattern):
+    with pytest.raises(ProtocolError, match=pattern):
+        decode_heartbeat(wire("heartbeat", fields))

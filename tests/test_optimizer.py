@@ -430,3 +430,31 @@ def test_iteration_benchmark_reports_its_ratio():
     expected = report["iteration_ms"] / report["clip_ms"]
     assert report["overhead_ratio"] == pytest.approx(expected, rel=0.1)
     assert report["iteration_ms"] > 0 and report["clip_ms"] > 0
+
+
+def test_stray_vertices_far_from_the_faces_neither_frame_nor_break_the_run(guidance):
+    """Loose vertices (in no face) far from a tetrahedron: the unit frame and the cameras come
+    from the faces' vertices (the tetrahedron fills the views as it would alone), the run
+    renders and finishes, and the loose vertices come back exactly where they were, also
+    for an object with views of its own."""
+    faces = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
+    tetrahedron = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    loose = np.array([[5.0, 5, 5], [6, 6, 6]])
+    alone = Scene([SceneObject("tet", tetrahedron, faces)], "a tetrahedron")
+    obj = SceneObject("tet", np.vstack([tetrahedron, loose]), faces, prompt="a pyramid")
+    scene = Scene([obj], "a tetrahedron")
+    for got, want in zip(scene.bounding_sphere(), alone.bounding_sphere(), strict=True):
+        np.testing.assert_array_equal(got, want)
+    config = small_config(render_res=64, iterations=3)
+    state = ObjectState.build(obj, config, torch.device("cpu"), np.random.default_rng(0))
+    assert (
+        state.frame_scale
+        == ObjectState.build(
+            alone.objects[0], config, torch.device("cpu"), np.random.default_rng(0)
+        ).frame_scale
+    )
+    seen = []
+    result = generate(scene, config, guidance=guidance, on_progress=seen.append).objects[0]
+    assert [p.iteration for p in seen][-1] == 3
+    np.testing.assert_array_equal(result.control_vertices[4:], loose)
+    assert not np.array_equal(result.control_vertices[:4], tetrahedron)  # the faces moved

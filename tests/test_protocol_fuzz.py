@@ -43,6 +43,7 @@ import numpy as np
 import pytest
 from test_worker import ENV, ROOT
 
+from clipmesh.liveness import OPTIMIZING, Mark
 from clipmesh.protocol import (
     BLENDER_TO_WORKER,
     WORKER_TO_BLENDER,
@@ -60,11 +61,13 @@ from clipmesh.worker.messages import (
     Streaming,
     decode_done,
     decode_error,
+    decode_heartbeat,
     decode_log,
     decode_progress,
     decode_start,
     decode_topology,
     decode_update,
+    encode_heartbeat,
     encode_start,
     encode_topology,
     encode_update,
@@ -87,7 +90,7 @@ WORKER_TIMEOUT_S = 60
 #: The JSON values substituted for every field in turn.
 OTHER_TYPES: list[Any] = [None, True, -1, 2**70, 1e308, "x", [], {}, [[[]]]]
 #: Versions other than 1, in the types JSON has.
-BAD_VERSIONS: list[Any] = [0, 1, 3, -1, "2", 2.0, None, True, 2**70, [2], {}]
+BAD_VERSIONS: list[Any] = [0, 2, 4, -1, "3", 3.0, None, True, 2**70, [3], {}]
 #: Dtype names off the whitelist (and a few that are not names at all).
 BAD_DTYPES: list[Any] = ["bool", "object", "int16", ">f4", "<f8", "complex64", "U10", "V8"]
 BAD_DTYPES += ["", "float32 ", "O", 5, None, ["float32"]]
@@ -159,7 +162,7 @@ def base_messages() -> dict[str, tuple[str, dict, dict]]:
         "done": (TO_BLENDER, {**update_fields, "stopped": False, "iterations": 4}, update_arrays),
         "error": (TO_BLENDER, {"kind": "input", "message": "bad", "traceback": None}, {}),
         "log": (TO_BLENDER, {"level": "INFO", "message": "hello"}, {}),
-        "heartbeat": (TO_BLENDER, {}, {}),
+        "heartbeat": (TO_BLENDER, encode_heartbeat(Mark(OPTIMIZING, 4)), {}),
     }
 
 
@@ -172,7 +175,7 @@ DECODERS: dict[str, Callable[[Message], Any]] = {
     "done": lambda m: decode_done(m, N_OBJECTS),
     "error": decode_error,
     "log": decode_log,
-    "heartbeat": lambda m: None,
+    "heartbeat": decode_heartbeat,
 }
 
 
@@ -661,11 +664,11 @@ def spliced_start(**raw: str) -> bytes:
 
 ISSUE_FRAMES = {
     "repro": join(
-        b'{"v":2,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
+        b'{"v":3,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
     ),
     "5000-digits": spliced_start(**{"objects.0.level": "9" * 5000}),
     "shape-2**63": join(
-        {"v": 2, "type": "start", "arrays": [
+        {"v": 3, "type": "start", "arrays": [
             {"name": "0.faces", "dtype": "int32", "shape": [2**63, 0], "nbytes": 0}
         ]}
     ),

@@ -13,16 +13,19 @@ import sys
 from io import BytesIO
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from readme_table import ENGINE, Triggers
 from small_runs import small_config, small_sphere
 
 from clipmesh.guidance import ClipGuidance, ModelSpec, OfflineError
+from clipmesh.optim.config import preset
 from clipmesh.optim.loop import NumericalError, generate
 from clipmesh.optim.memory import out_of_memory_message
 from clipmesh.protocol import encode, iter_messages
-from clipmesh.scene import Scene
+from clipmesh.scene import Scene, SceneObject
+from clipmesh.targets import Target
 from clipmesh.worker.messages import StartRequest, Streaming, encode_start
 from clipmesh.worker.run import Worker
 
@@ -30,6 +33,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 triggers = Triggers(ENGINE)
+TETRAHEDRON_FACES = np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
 
 
 def start_frame(model: str) -> bytes:
@@ -45,6 +49,28 @@ def start_frame(model: str) -> bytes:
 def worker_errors(stdout: bytes) -> list[dict]:
     """The fields of the ``error`` frames among the worker's output."""
     return [m.fields for m in iter_messages(BytesIO(stdout)) if m.type == "error"]
+
+
+@triggers("object 'Name': its faces have no size to frame ...")
+def test_an_object_collapsed_to_a_point_or_with_a_vertex_far_away():
+    messages = []
+    for vertices in (np.zeros((4, 3)), np.vstack([np.eye(3), [[0.0, 0.0, 3e7]]])):
+        with pytest.raises(ValueError) as error:
+            SceneObject("Name", vertices, TETRAHEDRON_FACES)
+        messages.append(str(error.value))
+    return messages
+
+
+@triggers("texture_res must be an integer in [1, 8192], got ...")
+def test_a_setting_or_a_weight_out_of_its_range():
+    messages = []
+    for changes in ({"texture_res": 100_000}, {"lr": -1.0}, {"high_res": "yes"}):
+        with pytest.raises(ValueError) as error:
+            preset("draft", **changes)
+        messages.append(str(error.value))
+    with pytest.raises(ValueError) as error:
+        Target(text="blurry", weight=1e6)
+    return [*messages, str(error.value)]
 
 
 @triggers("the worker's Python ... cannot import 'torch'")

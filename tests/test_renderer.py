@@ -84,3 +84,22 @@ def test_mipmapping_is_closer_to_a_supersampled_render():
     error_trilinear = (trilinear - reference)[0][inside].abs().mean()
     assert error_trilinear < 0.5 * error_bilinear, (error_trilinear, error_bilinear)
     assert math.isfinite(error_trilinear.item())
+
+
+def test_a_view_that_sees_nothing_is_its_background_with_zero_gradients():
+    """Every stage on zero fragments (an object out of view, or only a first layer): the
+    background, zero coverage, and gradients that are zeros, with every option that has a
+    per-fragment path on (two layers, mipmaps, a normal map, light, antialiasing)."""
+    res = 16
+    albedo = torch.rand(8, 8, 4, requires_grad=True)
+    mesh = sphere_mesh(albedo)
+    mesh.positions = (mesh.positions + torch.tensor([0.0, 0.0, 50.0])).requires_grad_()
+    mesh.normal_map = torch.full((8, 8, 3), 0.5, requires_grad=True)
+    background = torch.rand(1, res, res, 3)
+    out = render(mesh, front_camera(), res, background, light_pos=torch.tensor([[0.0, -5.0, 0]]),
+                 layers=2, filter="linear-mipmap-linear")  # fmt: skip
+    assert all(len(layer.pixel) == 0 for layer in out.layers)
+    assert torch.equal(out.image, background) and not out.alpha.any()
+    out.image.sum().backward()
+    for leaf in (mesh.positions, albedo, mesh.normal_map):
+        assert leaf.grad is None or not leaf.grad.any()

@@ -108,6 +108,7 @@ def test_what_is_no_image_is_refused_by_name(pixels, message):
         ({"text": "a", "weight": -1.0}, "finite number above 0"),
         ({"text": "a", "weight": math.inf}, "finite number above 0"),
         ({"text": "a", "weight": math.nan}, "finite number above 0"),
+        ({"text": "a", "weight": 1e308}, r"finite number above 0 and at most 1000, got 1e\+308"),
         ({"text": "a", "weight": True}, "finite number above 0"),
         ({"text": "a", "weight": "2"}, "finite number above 0"),
         ({"image": np.zeros((4, 4))}, r"\[H,W,3\] RGB array"),

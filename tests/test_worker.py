@@ -373,7 +373,7 @@ GROUND_FACES = len(plane_object().faces)
         ({"objects.1.level": 2**40}, ["'Ground'", "level must be an integer in 0..6"]),
         ({"1.uv_faces": np.full((GROUND_FACES, 3), 7, np.int32)}, ["'Ground'", "UV indices"]),
         ({"config.iterationz": 3}, ["unknown config keys", "iterationz"]),
-        ({"config.batch": 0}, ["batch must be at least 1"]),
+        ({"config.batch": 0}, ["batch must be an integer in [1, 256], got 0"]),
         ({"streaming.every": 0}, ["streaming.every must be a positive integer"]),
         ({"objects.0.name": "Ground"}, ["names must be unique"]),
         ({"objects.0.trainable": []}, ["every object is frozen"]),

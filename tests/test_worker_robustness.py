@@ -2,12 +2,13 @@
 
 Issue 15: whatever a frame holds, and whatever Python error decoding it raises, the worker
 answers with one ``error`` of kind "input" and a clean exit, before or during a run; it sends
-a ``heartbeat`` from a thread of its own from ``start`` until ``done`` or ``error``; and no
-state it sends holds NaN or infinity.
+a ``heartbeat`` from a thread of its own from ``start`` until ``done`` or ``error``, each with
+the progress mark of its main thread's work; and no state it sends holds NaN or infinity.
 """
 
 from __future__ import annotations
 
+import os
 import struct
 import threading
 import time
@@ -15,14 +16,15 @@ from io import BytesIO
 
 import numpy as np
 import pytest
-from test_worker import Child, frames, request, start_message
+from test_worker import Child, frames, plane_object, request, sphere_object, start_message
 from tiny_clip import write_tiny_model_dir
 
+from clipmesh import liveness
 from clipmesh.geometry import uv_sphere
-from clipmesh.optim.loop import NumericalError, ObjectResult, Progress, Result
+from clipmesh.optim.loop import NumericalError, ObjectResult, Progress, Result, _Loop
 from clipmesh.protocol import WORKER_TO_BLENDER, Message, encode, iter_messages
 from clipmesh.worker import messages as worker_messages
-from clipmesh.worker.messages import decode_update, encode_start
+from clipmesh.worker.messages import decode_heartbeat, decode_update, encode_start
 from clipmesh.worker.run import EXIT_ERROR, EXIT_INPUT, Worker
 
 
@@ -38,7 +40,7 @@ def raw_frame(header: bytes) -> bytes:
 
 def huge_integer_frame(message_type: str) -> bytes:
     """A header with a 5000-digit integer: past Python's int conversion limit (4300)."""
-    header = b'{"v":2,"type":"%s","n":%s,"arrays":[]}' % (message_type.encode(), b"7" * 5000)
+    header = b'{"v":3,"type":"%s","n":%s,"arrays":[]}' % (message_type.encode(), b"7" * 5000)
     return raw_frame(header)
 
 
@@ -60,11 +62,11 @@ def run_bytes(data: bytes, worker: Worker | None = None) -> tuple[int, list[Mess
 
 NOT_A_NUMBER_MATRIX = [[{}, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]
 HUGE_SHAPE = raw_frame(
-    b'{"v":2,"type":"start","arrays":[{"name":"0.faces","dtype":"int32",'
+    b'{"v":3,"type":"start","arrays":[{"name":"0.faces","dtype":"int32",'
     b'"shape":[9223372036854775808,0],"nbytes":0}]}'
 )
 ISSUE_REPRO = raw_frame(
-    b'{"v":2,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
+    b'{"v":3,"type":"start","objects":[{"trainable":5}],"prompt":"x","arrays":[]}'
 )
 
 
@@ -243,13 +245,52 @@ def test_heartbeats_come_from_start_to_done_and_never_after(tiny_model, tmp_path
     types = [m.type for _, m in received]
     assert types[-1] == "done", types  # nothing after done, no heartbeat either
     beats = [(t, m) for t, m in received if m.type == "heartbeat"]
-    assert all(m.fields == {} and m.arrays == {} for _, m in beats)
+    assert all(decode_heartbeat(m).phase in liveness.PHASES and m.arrays == {} for _, m in beats)
     # While the model loads, before anything of the run.
     first_frame = types.index("topology")
     assert types[:first_frame].count("heartbeat") >= 2
     # At the interval, from the first beat on to done.
     elapsed = received[-1][0] - beats[0][0]
     assert len(beats) >= elapsed / INTERVAL_S - 1, (len(beats), elapsed)
+
+
+def test_the_heartbeat_carries_the_mark_of_the_main_threads_work(tiny_model, monkeypatch):
+    """Each beat carries the latest progress mark: the phases in their order, the iteration
+    while optimizing, also between reports; a main thread that blocks (here in iteration 3)
+    leaves the mark where it was while the beats go on: what Blender tells it by."""
+    blocked, release = threading.Event(), threading.Event()
+    step = _Loop.step
+
+    def blocking_step(loop):
+        if loop.run.iteration == 3 and not release.is_set():
+            blocked.set()
+            release.wait(30)
+        return step(loop)
+
+    def unblock_later():
+        blocked.wait(30)
+        time.sleep(10 * 0.02)  # ten beats' time
+        release.set()
+
+    monkeypatch.setattr(_Loop, "step", blocking_step)
+    read_fd, write_fd = os.pipe()  # stdin stays open: its end would stop the run
+    frames_out = BytesIO()
+    worker = Worker(os.fdopen(read_fd, "rb", buffering=0), frames_out, heartbeat_s=0.02)
+    frame = encode("start", *encode_start(request(tiny_model)))
+    threading.Thread(target=os.write, args=(write_fd, frame), daemon=True).start()
+    threading.Thread(target=unblock_later, daemon=True).start()
+    try:
+        assert worker.run() == 0
+    finally:
+        os.close(write_fd)
+    sent = list(iter_messages(BytesIO(frames_out.getvalue()), types=WORKER_TO_BLENDER))
+    marks = [decode_heartbeat(m) for m in sent if m.type == "heartbeat"]
+    phases = [liveness.PHASES.index(m.phase) for m in marks]
+    assert phases == sorted(phases), marks  # never back to an earlier phase
+    counts = [m.count for m in marks if m.phase == liveness.OPTIMIZING]
+    assert counts == sorted(counts) and counts[-1] >= 3, marks
+    # Blocked in iteration 3 (between the reports of 2 and 4): the same mark, beat after beat.
+    assert marks.count(liveness.Mark(liveness.OPTIMIZING, 3)) >= 5, marks
 
 
 def test_no_heartbeat_follows_an_error(monkeypatch):
@@ -389,3 +430,35 @@ def test_an_error_goes_out_whatever_its_message_holds():
     message, trace = error.fields["message"], error.fields["traceback"]
     assert message.startswith("bad \\ud800 xxx") and len(message) < 10_000
     assert trace.endswith("yyy \\udfff") and len(trace) < 100_000
+
+
+# --------------------------------------------------------------------------------------------
+# Values a client may send that no check used to name: refused by name, before any work
+
+ONE_POINT = np.zeros_like(sphere_object().vertices)  # the optimized sphere, collapsed
+FAR = plane_object().vertices.copy()  # the frozen ground, one corner far away
+FAR[4] = (1e300, 0.0, 0.0)
+
+
+@pytest.mark.parametrize(
+    ("changes", "expected"),
+    [
+        ({"config.device": 5}, "device must be 'auto', 'cpu', 'mps' or a match of"),
+        ({"config.seed": "s"}, "seed must be an integer in [0, 9223372036854775807], got 's'"),
+        ({"config.texture_res": 10**9}, "texture_res must be an integer in [1, 8192]"),
+        ({"config.iterations": "x"}, "iterations must be an integer in [0, 1000000], got 'x'"),
+        ({"0.vertices": ONE_POINT}, "'Sphere.001': its faces have no size to frame"),
+        ({"1.vertices": FAR}, "'Ground': vertex 4 lies beyond 1e+07 from the origin (1e+300, 0,"),
+        (
+            {"negatives": [{"text": "blurry", "weight": 1e308, "label": "", "size": None}]},
+            "the weight must be a finite number above 0 and at most 1000, got 1e+308",
+        ),
+    ],
+    ids=["device", "seed", "texture-res", "iterations", "one-point", "far-vertex", "weight"],
+)
+def test_absurd_values_are_input_errors_naming_the_field(changes, expected):
+    code, sent = run_bytes(start_frame(**changes))
+    assert code == EXIT_INPUT
+    assert [m.type for m in sent] == ["error"]
+    assert sent[0].fields["kind"] == "input"
+    assert expected in sent[0].fields["message"]

@@ -38,9 +38,11 @@ from huggingface_hub import (
 )
 from huggingface_hub.errors import RemoteEntryNotFoundError
 from huggingface_hub.file_download import repo_folder_name
+from huggingface_hub.utils import tqdm as hub_tqdm
 from open_clip.constants import HF_CONFIG_NAME, HF_SAFE_WEIGHTS_NAME, HF_WEIGHTS_NAME
 from torch import Tensor, nn
 
+from .. import liveness
 from .objective import Objective, objective_loss
 from .shipped import shipped_model_dir
 
@@ -178,6 +180,23 @@ def _cached_hub_file(
     return None
 
 
+class _MarkedBar(hub_tqdm):
+    """huggingface_hub's progress bar, its bytes also the process's progress mark
+    (:mod:`clipmesh.liveness`), shown or not: a download moves the mark with every chunk that
+    arrives (over HTTP every 10 MiB, huggingface_hub's chunk; over Xet more often)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.bytes_so_far = int(kwargs.get("initial") or 0)
+        liveness.mark(liveness.DOWNLOADING, self.bytes_so_far)
+
+    def update(self, n: float | None = 1) -> bool | None:
+        # Counted here: a bar that is not shown (no terminal) counts nothing itself.
+        self.bytes_so_far += int(n or 0)
+        liveness.mark(liveness.DOWNLOADING, self.bytes_so_far)
+        return super().update(n)
+
+
 def _download_hub_file(
     repo_id: str, candidates: Sequence[str], cache_dir: str | os.PathLike[str] | None
 ) -> str:
@@ -204,6 +223,7 @@ def _download_hub_file(
             endpoint=endpoint,
             library_name="open_clip",
             library_version=open_clip.__version__,
+            tqdm_class=_MarkedBar,
         )
     raise FileNotFoundError(f"None of {candidates} exist in the Hugging Face Hub repo {repo_id}")
 
@@ -292,6 +312,7 @@ def _fetch_tag_weights(
         try:
             if hf_hub:
                 return _download_hub_file(repo_id, candidates, cache_dir)
+            liveness.mark(liveness.DOWNLOADING, 0)  # open_clip's own loop marks nothing more
             return open_clip.pretrained.download_pretrained_from_url(
                 url, cache_dir=None if cache_dir is None else str(cache_dir)
             )
@@ -357,6 +378,7 @@ def _resolve(
     spec: ModelSpec, cache_dir: str | os.PathLike[str] | None, offline: bool | None
 ) -> _Resolved:
     """Turn a spec into open_clip arguments with local weights; fetch them if allowed."""
+    liveness.mark(liveness.LOADING_MODEL)
     # A shipped model's name (clipmesh/guidance/shipped.py) is its local-dir: folder.
     if (shipped := shipped_model_dir(spec.name)) is not None:
         return _Resolved(f"local-dir:{shipped}", None, {})
@@ -444,6 +466,7 @@ def load_model(
         pretrained_text=spec.pretrained is not None,
         cache_dir=cache,
     )
+    liveness.mark(liveness.LOADING_MODEL)
     tokenizer = open_clip.get_tokenizer(resolved.model_name, cache_dir=cache)
     pp = open_clip.get_model_preprocess_cfg(model)
     if resolved.model_name.startswith("local-dir:"):  # weights from the folder (shipped ones)

@@ -34,6 +34,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .. import liveness
+
 logger = logging.getLogger(__name__)
 
 
@@ -593,6 +595,7 @@ class DiffusionPrior(nn.Module):
         abar = self.alphas_cumprod.double()
         x = self._init_noise((cond_text.shape[0], self.cfg.dim), generator)
         for i, t_now in enumerate(times.tolist()):
+            liveness.mark(liveness.SAMPLING_PRIOR, i)
             t = torch.full((x.shape[0],), t_now, dtype=torch.long, device=x.device)
             x0 = self._x_start(x, t, self.predict_guided(x, t, cond_text, cond_scale, **text))
             if full:  # the stored tables, exactly as the reference
@@ -631,6 +634,7 @@ class DiffusionPrior(nn.Module):
         abar = self.alphas_cumprod
         x = self._init_noise((cond_text.shape[0], self.cfg.dim), generator)
         for i, t_now in enumerate(times.tolist()):
+            liveness.mark(liveness.SAMPLING_PRIOR, i)
             t = torch.full((x.shape[0],), t_now, dtype=torch.long, device=x.device)
             x0 = self._x_start(x, t, self.predict_guided(x, t, cond_text, cond_scale, **text))
             a_t = abar[t_now]

@@ -4,9 +4,86 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
+import re
 from dataclasses import dataclass
 
-__all__ = ["PRESETS", "Config", "parse_clip_spec", "preset"]
+from ..scene import MAX_LEVEL
+
+__all__ = ["FIELD_RULES", "MAX_CLIP_MODELS", "PRESETS", "Config", "parse_clip_spec", "preset"]
+
+
+@dataclass(frozen=True)
+class Number:
+    """The values of a numeric Config field: ``kind`` (int or float; never a bool) in
+    [low, high], ``low`` itself excluded with ``open_low``; None too with ``optional``."""
+
+    kind: type
+    low: float
+    high: float
+    open_low: bool = False
+    optional: bool = False
+
+    def describe(self) -> str:
+        show = (lambda x: str(int(x))) if self.kind is int else (lambda x: f"{x:g}")
+        kind = "an integer" if self.kind is int else "a number"
+        text = f"{kind} in {'(' if self.open_low else '['}{show(self.low)}, {show(self.high)}]"
+        return text + " or None" if self.optional else text
+
+    def check(self, name: str, value: object) -> int | float | None:
+        """``value`` as ``kind`` (None where optional); ValueError naming ``name`` else."""
+        if value is None and self.optional:
+            return None
+        typed = isinstance(value, numbers.Integral if self.kind is int else numbers.Real)
+        if typed and not isinstance(value, bool) and math.isfinite(value):
+            above = value > self.low if self.open_low else value >= self.low
+            if above and value <= self.high:
+                return self.kind(value)
+        raise ValueError(f"{name} must be {self.describe()}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Choice:
+    """A string Config field: one of ``values``, or a full match of ``pattern``; None too
+    with ``optional``; at most ``max_length`` characters."""
+
+    values: tuple[str, ...] = ()
+    pattern: str | None = None
+    optional: bool = False
+    max_length: int = 4096
+
+    def describe(self) -> str:
+        parts = [repr(v) for v in self.values]
+        if self.pattern is not None:
+            parts.append(f"a match of {self.pattern!r}")
+        if not parts:
+            return f"a string of 1 to {self.max_length} characters"
+        return parts[0] if len(parts) == 1 else f"{', '.join(parts[:-1])} or {parts[-1]}"
+
+    def check(self, name: str, value: object) -> str | None:
+        if value is None and self.optional:
+            return None
+        if isinstance(value, str) and 0 < len(value) <= self.max_length:
+            if not self.values and self.pattern is None:
+                return value
+            if value in self.values or (self.pattern and re.fullmatch(self.pattern, value)):
+                return value
+        optional = " or None" if self.optional else ""
+        raise ValueError(f"{name} must be {self.describe()}{optional}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class Switch:
+    """A bool Config field: True or False, nothing that merely reads as one."""
+
+    def check(self, name: str, value: object) -> bool:
+        if isinstance(value, bool):
+            return value
+        raise ValueError(f"{name} must be True or False, got {value!r}")
+
+
+#: Most CLIP models one run scores with (each is a forward and backward an iteration).
+MAX_CLIP_MODELS = 8
 
 
 @dataclass
@@ -84,39 +161,13 @@ class Config:
     object_views: int | None = None  # views framed on each object with its own prompt
 
     def __post_init__(self) -> None:
-        if self.iterations < 0:
-            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
-        positive = ("batch", "render_res", "texture_res", "layers", "blur_kernel", "progress_every")
-        for name in positive:
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.texture_filter not in ("linear", "linear-mipmap-linear"):
-            raise ValueError(
-                "texture_filter must be 'linear' or 'linear-mipmap-linear', "
-                f"got {self.texture_filter!r}"
-            )
-        if self.initial_alpha is not None and not 0.0 <= self.initial_alpha <= 1.0:
-            raise ValueError(f"initial_alpha must be in [0, 1] or None, got {self.initial_alpha}")
-        if self.ambient < 0:
-            raise ValueError(f"ambient must be >= 0, got {self.ambient}")
-        if not 0.0 <= self.negative_margin <= 2.0:
-            raise ValueError(f"negative_margin must be in [0, 2], got {self.negative_margin}")
-        if self.reposition_limit < 0:
-            raise ValueError(f"reposition_limit must be >= 0, got {self.reposition_limit}")
-        if self.level < 0:
-            raise ValueError(f"level must be >= 0, got {self.level}")
-        if not self.clip_models:
-            raise ValueError("at least one CLIP model is needed")
-        self.clip_models = tuple(
-            (str(n), None if t is None else str(t)) for n, t in self.clip_models
-        )
-        self.fov_deg = tuple(float(x) for x in self.fov_deg)
-        self.distance = tuple(float(x) for x in self.distance)
-        for name, low, high in (("distance", 0.0, math.inf), ("fov_deg", 0.0, 180.0)):
-            pair = getattr(self, name)
-            if len(pair) != 2 or not low < pair[0] <= pair[1] < high:
-                raise ValueError(f"{name} must be (min, max) with {low} < min <= max < {high}, "
-                                 f"got {pair}")  # fmt: skip
+        """One check per field (``FIELD_RULES``), each naming its field and what it takes;
+        values come out as their declared types (a numpy integer as an int, ...)."""
+        for name, rule in FIELD_RULES.items():
+            setattr(self, name, rule.check(name, getattr(self, name)))
+        self.fov_deg = _range("fov_deg", self.fov_deg, 0.0, 179.0)
+        self.distance = _range("distance", self.distance, 0.0, 1e3)
+        self.clip_models = _clip_models(self.clip_models)
 
     def to_dict(self) -> dict:
         """JSON-ready copy (tuples become lists)."""
@@ -126,10 +177,7 @@ class Config:
     def from_dict(cls, data: dict) -> Config:
         """Inverse of :meth:`to_dict`; unknown keys are an error that names them."""
         _check_known(data)
-        values = dict(data)
-        if "clip_models" in values:
-            values["clip_models"] = tuple(tuple(m) for m in values["clip_models"])
-        return cls(**values)
+        return cls(**data)
 
     def replace(self, **changes) -> Config:
         return dataclasses.replace(self, **changes)
@@ -173,6 +221,76 @@ PRESETS: dict[str, dict] = {
         "clip_models": (("offline-shapes", None),),
     },
 }
+
+
+#: The check of every Config field but the pairs (fov_deg, distance) and clip_models. The
+#: bounds leave room far past any preset and stop what no machine could run (a 10^9 texture)
+#: or no run could mean (a negative learning rate) before anything is allocated.
+FIELD_RULES: dict[str, Number | Choice | Switch] = {
+    "iterations": Number(int, 0, 1_000_000),
+    "lr": Number(float, 0.0, 10.0),
+    "lr_decay": Number(float, 0.0, 1.0),
+    "laplacian_start": Number(float, 0.0, 1e6),
+    "laplacian_min": Number(float, 0.0, 1e6),
+    "laplacian_decay": Number(float, 0.0, 1.0),
+    "batch": Number(int, 1, 256),
+    "render_res": Number(int, 1, 4096),
+    "layers": Number(int, 1, 8),
+    "elevation_max_deg": Number(float, 0.0, 90.0),
+    "elevation_beta": Number(float, 0.0, 100.0, open_low=True),
+    "reposition_limit": Number(float, 0.0, 10.0),
+    "untextured_until": Number(float, 0.0, 1.0),
+    "texture_filter": Choice(("linear", "linear-mipmap-linear")),
+    "ambient": Number(float, 0.0, 1.0),
+    "texture_res": Number(int, 1, 8192),
+    "initial_alpha": Number(float, 0.0, 1.0, optional=True),
+    "blur_kernel": Number(int, 1, 63),
+    "blur_sigma": Number(float, 0.0, 100.0, open_low=True),
+    "level": Number(int, 0, MAX_LEVEL),
+    "clip_weight": Number(float, 0.0, 1e3),
+    "negative_margin": Number(float, 0.0, 2.0),
+    "prior_weight": Number(float, 0.0, 1e3),
+    "prior_checkpoint": Choice(optional=True),
+    "prior_model": Choice(max_length=256),
+    "prior_steps": Number(int, 1, 1000, optional=True),
+    "prior_cond_scale": Number(float, 0.0, 100.0),
+    "limit_surface": Switch(),
+    "backgrounds": Switch(),
+    "reposition": Switch(),
+    "high_res": Switch(),
+    "seed": Number(int, 0, 2**63 - 1),
+    "device": Choice(("auto", "cpu", "mps"), pattern=r"cuda(:[0-9]{1,3})?"),
+    "deterministic": Switch(),
+    "progress_every": Number(int, 1, 1_000_000),
+    "checkpoint_every": Number(int, 0, 1_000_000),
+    "object_views": Number(int, 1, 256, optional=True),
+}
+
+
+def _range(name: str, value: object, low: float, high: float) -> tuple[float, float]:
+    """(min, max) of finite numbers with low < min <= max <= high, as floats."""
+    if isinstance(value, list | tuple) and len(value) == 2:
+        pair = [Number(float, low, high, open_low=True).check(name, x) for x in value]
+        if pair[0] <= pair[1]:
+            return pair[0], pair[1]
+    raise ValueError(f"{name} must be (min, max) with {low:g} < min <= max <= {high:g}, "
+                     f"got {value!r}")  # fmt: skip
+
+
+def _clip_models(value: object) -> tuple[tuple[str, str | None], ...]:
+    """1 to MAX_CLIP_MODELS (name, tag or None) pairs of strings."""
+    if isinstance(value, list | tuple) and 0 < len(value) <= MAX_CLIP_MODELS:
+        name, tag = Choice(max_length=1024), Choice(optional=True, max_length=4096)
+        models = []
+        for i, model in enumerate(value):
+            if not isinstance(model, list | tuple) or len(model) != 2:
+                break
+            models.append((name.check(f"clip_models[{i}] name", model[0]),
+                           tag.check(f"clip_models[{i}] tag", model[1])))  # fmt: skip
+        else:
+            return tuple(models)
+    raise ValueError(f"clip_models must be 1 to {MAX_CLIP_MODELS} (name, tag or None) pairs, "
+                     f"got {value!r}")  # fmt: skip
 
 
 def _check_known(keys) -> None:

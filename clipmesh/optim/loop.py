@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
+from .. import liveness
 from ..render.antialias import edge_neighbours
 from ..render.augment import random_backgrounds
 from ..render.camera import (
@@ -235,9 +236,11 @@ def _generate(
     out_of_memory = False
     try:
         while loop.run.iteration < config.iterations:
+            liveness.mark(liveness.OPTIMIZING, loop.run.iteration)
             parts = loop.step()
             if parts is not None and loop.report(parts, on_progress):
                 log.info("stopped at iteration %d on request", loop.run.iteration)
+                liveness.mark(liveness.FINISHING)
                 return loop.result(stopped=True)
     except Exception as error:
         if not is_out_of_memory(error):
@@ -246,6 +249,7 @@ def _generate(
     if out_of_memory:
         parts = None
         raise loop.out_of_memory()
+    liveness.mark(liveness.FINISHING)
     return loop.result()
 
 
@@ -282,6 +286,7 @@ class _Loop:
         ``checkpoint_dir`` with ``resume``)."""
         if guidance is None:
             guidance = load_guidance(config)
+        liveness.mark(liveness.PREPARING)
         rng = np.random.default_rng(config.seed)
         generator = torch.Generator().manual_seed(config.seed)
         states = [ObjectState.build(obj, config, device, rng) for obj in scene.objects]
@@ -292,6 +297,7 @@ class _Loop:
         if resume and checkpoint is not None and checkpoint.exists():
             _restore(load_checkpoint(checkpoint), params, optimizer, generator, run, states)
             log.info("resumed from %s at iteration %d", checkpoint, run.iteration)
+        liveness.mark(liveness.PREPARING)
         centre, radius = scene.bounding_sphere()
         # Without the high-resolution step (an ablation), views render at CLIP's input size.
         res = config.render_res if config.high_res else max(guidance.input_sizes)
@@ -503,7 +509,7 @@ def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.T
             continue
         prompt = state.obj.prompt
         with torch.no_grad():
-            points = state.rendered_points()[0]
+            points = state.rendered_points()[0][state.faces.unique()]  # what renders
             low, high = points.min(0).values, points.max(0).values
             own_centre = ((low + high) / 2).cpu().numpy()
             own_radius = float((points - (low + high) / 2).norm(dim=1).max())

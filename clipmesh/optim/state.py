@@ -124,7 +124,10 @@ class ObjectState:
         else:
             normal_map = 2.0 * np.asarray(obj.normal_map, dtype=np.float64) - 1.0
         moves = "vertices" in obj.trainable
-        centre, scale = unit_frame(obj.vertices) if moves else (np.zeros(3), 1.0)
+        if moves:
+            centre, scale = unit_frame(obj.vertices[obj.face_vertex_mask()])
+        else:
+            centre, scale = np.zeros(3), 1.0
         surface = None
         faces, render_uvs, render_uv_faces = obj.faces, uvs, uv_faces
         if moves and config.limit_surface:

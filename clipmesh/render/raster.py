@@ -463,4 +463,4 @@ def interpolate_derivatives(
                 clip_pos.detach(), tris, frags.pixel, frags.triangle, height, width, shift
             )
             steps.append(_combine(values, bary) - base)
-        return torch.stack(steps, dim=-1).reshape(len(base), -1)
+        return torch.stack(steps, dim=-1).reshape(len(base), 2 * values.shape[-1])

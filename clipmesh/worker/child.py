@@ -175,14 +175,22 @@ class ChildProcess:
     def stop(self, *, exit_grace: float, terminate_grace: float) -> int:
         """End the child and wait for it: close its stdin (a child that reads it takes the end
         of input as the signal to finish) and give it ``exit_grace`` seconds, then terminate
-        and give it ``terminate_grace`` seconds, then kill. Returns the exit status."""
+        and give it ``terminate_grace`` seconds, then kill. A child given no grace at all
+        (both 0) is killed at once. Returns the exit status."""
         if self._process.poll() is None:
             self._close(self._process.stdin)
-            if self.wait(exit_grace) is None:
-                log.info("pid %d still runs %.0f s after its stdin closed", self.pid, exit_grace)
+            if exit_grace <= 0 and terminate_grace <= 0:
+                log.info("pid %d killed at once (given no time to finish)", self.pid)
+                self.kill()
+            elif self.wait(exit_grace) is None:
+                log.info("pid %d still runs %.1f s after its stdin closed", self.pid, exit_grace)
                 self.terminate()
                 if self.wait(terminate_grace) is None:
-                    log.warning("pid %d ignored SIGTERM; killing it", self.pid)
+                    log.warning(
+                        "pid %d still runs %.1f s after SIGTERM; killing it",
+                        self.pid,
+                        terminate_grace,
+                    )
                     self.kill()
         return self._process.wait()
 

@@ -43,10 +43,13 @@ layout, so that applying them is one ``foreach_set`` each)
     Python lacks a dependency; ``offline``: weights missing offline; ``numerical``;
     ``internal``: a bug, with its ``traceback``).
     ``log``: ``level``, ``message``.
-    ``heartbeat``: no fields, no arrays. The worker sends one every
-    :data:`HEARTBEAT_INTERVAL_S` seconds from a thread of its own, also while it loads models
-    or compiles; Blender declares the worker hung when none (nor any other frame) arrives
-    within its timeout.
+    ``heartbeat``: ``phase`` and ``count``, the latest progress mark of the worker's work
+    (:class:`~clipmesh.liveness.Mark`: a phase's name and a counter that moves, e.g. the
+    iteration, the bytes downloaded); no arrays. The worker sends one every
+    :data:`HEARTBEAT_INTERVAL_S` seconds from a thread of its own, also while its main thread
+    loads models or imports torch. Blender declares the worker hung when no frame at all
+    arrives within its timeout, and stuck when frames arrive but the mark does not move (nor
+    does a ``topology``, ``update`` or ``progress``, which only the main thread sends).
 
 Every ``decode_*`` function treats the message as hostile: a field of the wrong JSON type, an
 index or count out of its bounds, an array of the wrong dtype or shape, NaN or infinity where
@@ -64,6 +67,7 @@ from typing import Any
 
 import numpy as np
 
+from ..liveness import MAX_COUNT, MAX_PHASE_CHARS, Mark
 from ..protocol import Message, ProtocolError
 from ..scene import SceneObject
 from ..targets import MAX_IMAGE_SIDE, MAX_TARGETS, Target
@@ -82,19 +86,22 @@ __all__ = [
     "Streaming",
     "decode_done",
     "decode_error",
+    "decode_heartbeat",
     "decode_log",
     "decode_progress",
     "decode_start",
     "decode_topology",
     "decode_update",
+    "encode_heartbeat",
     "encode_start",
     "encode_topology",
     "encode_update",
     "pixels_from_map",
 ]
 
-#: Seconds between two ``heartbeat`` frames of the worker.
-HEARTBEAT_INTERVAL_S = 2.0
+#: Seconds between two ``heartbeat`` frames of the worker. Blender sees the progress mark only
+#: as often as a beat carries it, so this is also how finely it can tell a moving mark.
+HEARTBEAT_INTERVAL_S = 1.0
 
 #: Largest vertex count of a result mesh. Blender allocates the mesh from the topology message
 #: alone, before any vertex arrives: 16.7 M vertices is far beyond any generated mesh, and a
@@ -709,4 +716,33 @@ def decode_log(message: Message) -> LogRecord:
     return LogRecord(
         level=_get(f, "level", lambda v: isinstance(v, str), "a level's name", what),
         message=_get(f, "message", lambda v: isinstance(v, str), "a string", what),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# heartbeat
+
+
+def encode_heartbeat(where: Mark) -> dict[str, Any]:
+    """The fields of a ``heartbeat`` carrying the progress mark ``where``."""
+    return {"phase": where.phase, "count": int(where.count)}
+
+
+def _is_phase(value: Any) -> bool:
+    # Printable: the phase goes into a message a user reads, on one line.
+    return isinstance(value, str) and 0 < len(value) <= MAX_PHASE_CHARS and value.isprintable()
+
+
+def _is_mark_count(value: Any) -> bool:
+    return _is_int(value) and 0 <= value <= MAX_COUNT
+
+
+def decode_heartbeat(message: Message) -> Mark:
+    """The progress :class:`~clipmesh.liveness.Mark` a ``heartbeat`` carries."""
+    what = "heartbeat message"
+    f = message.fields
+    phase_text = f"a printable string of 1 to {MAX_PHASE_CHARS} characters"
+    return Mark(
+        phase=_get(f, "phase", _is_phase, phase_text, what),
+        count=_get(f, "count", _is_mark_count, f"an integer in 0..{MAX_COUNT}", what),
     )

@@ -12,7 +12,8 @@ Message flow (types and fields in :mod:`clipmesh.worker.messages`)::
     stop (or stdin closed) -------->
                               <----- done                      full maps, stopped, iterations
                               <----- heartbeat                 every HEARTBEAT_INTERVAL_S, from
-                                                               the start until done or error
+                                                               the start until done or error,
+                                                               with the progress mark
 
 A failed run ends with ``error`` instead of ``done`` (a numerical failure first sends its last
 good state as an ``update``); nothing follows either. Every malformed input, whatever Python
@@ -40,6 +41,7 @@ from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
 
+from .. import liveness
 from ..geometry import MeshError
 from ..optim.config import Config, preset
 from ..protocol import BLENDER_TO_WORKER, MessageReader, ProtocolError, write_message
@@ -216,7 +218,9 @@ class Worker:
     ``stop``, the end of the stream and a malformed frame all set :attr:`stop`, which the
     progress callback hands to ``generate``. With ``heartbeat_s``, a thread of its own sends
     a ``heartbeat`` every ``heartbeat_s`` seconds from the moment ``start`` is read until
-    ``done`` or ``error`` (:func:`main` passes ``messages.HEARTBEAT_INTERVAL_S``).
+    ``done`` or ``error`` (:func:`main` passes ``messages.HEARTBEAT_INTERVAL_S``), each with
+    the latest progress mark (:mod:`clipmesh.liveness`): this thread marks the start and the
+    engine's imports, the engine marks the rest as it works.
     """
 
     def __init__(
@@ -395,15 +399,17 @@ class Worker:
             self.stop.set()
 
     def _beat(self, interval: float) -> None:
-        """Heartbeat thread: a ``heartbeat`` every ``interval`` seconds until the run ends.
+        """Heartbeat thread: a ``heartbeat`` every ``interval`` seconds until the run ends,
+        each with the latest progress mark.
 
         A thread of its own, so that the beat goes on while the main thread is busy for long
-        (loading models, compiling kernels): Blender tells a slow worker from a hung one by it.
+        (importing torch, loading models): Blender tells a dead worker from a live one by the
+        beat, and a working one from one whose main thread is blocked by the mark it carries.
         """
         deadline = time.monotonic() + interval
         while not self._quiet.wait(max(0.0, deadline - time.monotonic())):
             try:
-                self.send("heartbeat")
+                self.send("heartbeat", messages.encode_heartbeat(liveness.current()))
             except _Gone:
                 return
             except Exception:  # a bug here must not take the run down; Blender's watchdog
@@ -429,6 +435,7 @@ class Worker:
         if message is None:
             log.info("stdin closed before a start message: nothing to do")
             return EXIT_ERROR
+        liveness.mark(liveness.STARTING, 0)
         if self.heartbeat_s is not None:
             threading.Thread(
                 target=self._beat, args=(self.heartbeat_s,), name="clipmesh-heartbeat", daemon=True
@@ -454,15 +461,16 @@ class Worker:
 
     def _generate(self, scene: Scene, config: Config) -> int:
         try:
-            from ..guidance import OfflineError
-            from ..optim.loop import (
-                NumericalError,
-                OutOfMemory,
-                generate,
-                load_guidance,
-                pick_device,
-            )
-            from ..optim.memory import is_out_of_memory, out_of_memory_message
+            with liveness.marking_imports(liveness.LOADING_ENGINE):  # seconds: torch, open_clip
+                from ..guidance import OfflineError
+                from ..optim.loop import (
+                    NumericalError,
+                    OutOfMemory,
+                    generate,
+                    load_guidance,
+                    pick_device,
+                )
+                from ..optim.memory import is_out_of_memory, out_of_memory_message
         except ModuleNotFoundError as error:
             return self.fail("setup", _missing_module(error))
         try:

@@ -2,9 +2,9 @@
 
 Run as ``python fake_worker.py CASE``; it reads nothing and writes, on stdout, the frames of
 CASE (see ``CASES``), then exits; or it acts out one of ``ACTIONS`` (a worker that crashes,
-one whose stdout a library scribbles on, one that runs until Blender closes its stdin). Frames
-are built by hand here, not with clipmesh.protocol, so that the malformed ones really are
-malformed.
+one whose stdout a library scribbles on, one that runs until Blender closes its stdin, one
+whose main thread blocks while its heartbeat thread beats on). Frames are built by hand here,
+not with clipmesh.protocol, so that the malformed ones really are malformed.
 """
 
 import json
@@ -12,11 +12,12 @@ import os
 import signal
 import struct
 import sys
+import threading
 import time
 
 
 def frame(header: dict, payload: bytes = b"") -> bytes:
-    data = json.dumps({"v": 2, **header}).encode()
+    data = json.dumps({"v": 3, **header}).encode()
     return struct.pack("<I", len(data)) + data + payload
 
 
@@ -30,6 +31,7 @@ PROGRESS = frame(
         "elapsed_s": 1.0, "eta_s": 8.0, "arrays": [],
     }
 )  # fmt: skip
+HEARTBEAT = frame({"type": "heartbeat", "phase": "optimizing", "count": 1, "arrays": []})
 CASES = {
     # A header that claims 12 bytes of array data, then the stream ends after 4.
     "truncated": PROGRESS
@@ -89,13 +91,27 @@ def stray_output() -> None:
     time.sleep(0.5)
 
 
+def stuck() -> None:
+    """A run whose main thread blocks after one report (a driver deadlock) while its heartbeat
+    thread beats on, with the same progress mark every time, until Blender ends it."""
+
+    def beat() -> None:
+        while True:
+            _out(HEARTBEAT)
+            time.sleep(0.1)
+
+    _out(PROGRESS)
+    threading.Thread(target=beat, daemon=True).start()
+    sys.stdin.buffer.read()
+
+
 def waits() -> None:
     """A run in progress: one report, then nothing until Blender closes stdin (Stop, close)."""
     _out(PROGRESS)
     sys.stdin.buffer.read()
 
 
-ACTIONS = {"killed": killed, "stray_output": stray_output, "waits": waits}
+ACTIONS = {"killed": killed, "stray_output": stray_output, "stuck": stuck, "waits": waits}
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ and the probe would have said on such a machine. No torch here.
 
 import importlib
 import stat
+import time
 from pathlib import Path
 
 import pytest
@@ -180,6 +181,24 @@ def test_a_worker_that_goes_silent(bpy, scene, session_module, tmp_path, worker_
     settings = fake_worker(tmp_path, worker_python, "waits")
     settings.hang_timeout_s = 1.0
     status = session_module.Session.start(bpy.context, [obj], settings).run_blocking()
+    assert status.state == "failed", status.message
+    return [status.message]
+
+
+@triggers(
+    "the worker made no progress for ... s (stuck while ...) and was ended; the result so far stays"
+)
+def test_a_worker_that_beats_but_does_not_move(bpy, scene, session_module, tmp_path, worker_python):
+    """Its heartbeat thread beats on, its main thread is blocked: the mark never moves."""
+    obj = cube(bpy, "Cube")
+    settings = fake_worker(tmp_path, worker_python, "stuck")
+    settings.hang_timeout_s = 1.0
+    start = time.monotonic()
+
+    def on_status(status):  # a run that is never ended fails here instead of hanging
+        assert time.monotonic() - start < 10, status.message
+
+    status = session_module.Session.start(bpy.context, [obj], settings).run_blocking(on_status)
     assert status.state == "failed", status.message
     return [status.message]
 

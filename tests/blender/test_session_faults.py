@@ -10,6 +10,7 @@ import importlib
 import json
 import os
 import random
+import re
 import signal
 import stat
 import struct
@@ -72,7 +73,7 @@ def _frame(header: dict, arrays: dict[str, np.ndarray] | None = None) -> bytes:
              "nbytes": len(data)}
         )  # fmt: skip
         payload += data
-    data = json.dumps({"v": 2, **header, "arrays": entries}).encode()
+    data = json.dumps({"v": 3, **header, "arrays": entries}).encode()
     return struct.pack("<I", len(data)) + data + payload
 
 
@@ -81,15 +82,32 @@ def _progress(iteration, iterations=9) -> bytes:
                    "loss": 0.5, "parts": {}, "elapsed_s": 1.0, "eta_s": 1.0})  # fmt: skip
 
 
-def _fake_python(tmp_path, worker_python, frames: bytes, then_sleep: float = 30.0) -> str:
-    """An executable that, run as the worker's Python, writes ``frames`` and then sleeps."""
-    data = tmp_path / "frames.bin"
+def _heartbeat(phase="optimizing", count=1) -> bytes:
+    return _frame({"type": "heartbeat", "phase": phase, "count": count})
+
+
+def _fake_python(
+    tmp_path, worker_python, frames: bytes, then_sleep: float = 30.0, beat: bytes = b""
+) -> str:
+    """An executable that, run as the worker's Python, writes ``frames`` and then sleeps; with
+    ``beat``, a thread of its own writes that frame every 0.1 s meanwhile: a heartbeat thread
+    that goes on while the main thread is blocked."""
+    data, beat_data = tmp_path / "frames.bin", tmp_path / "beat.bin"
     data.write_bytes(frames)
+    beat_data.write_bytes(beat)
     script = tmp_path / "fake_worker_script.py"
     script.write_text(
-        "import sys, time\n"
+        "import sys, threading, time\n"
         f"sys.stdout.buffer.write(open({str(data)!r}, 'rb').read())\n"
         "sys.stdout.buffer.flush()\n"
+        f"beat = open({str(beat_data)!r}, 'rb').read()\n"
+        "def beating():\n"
+        "    while True:\n"
+        "        sys.stdout.buffer.write(beat)\n"
+        "        sys.stdout.buffer.flush()\n"
+        "        time.sleep(0.1)\n"
+        "if beat:\n"
+        "    threading.Thread(target=beating, daemon=True).start()\n"
         f"time.sleep({then_sleep})\n"
     )
     launcher = tmp_path / "fake-python"
@@ -166,6 +184,71 @@ def test_headless_blocking_runs_end_on_a_silent_worker_too(
     status = session.run_blocking()
     assert time.monotonic() - start < HANG_S + SLACK_S
     assert status.state == "failed" and "stopped responding" in status.message
+
+
+# A worker whose main thread blocks after its first report (a driver deadlock, a download that
+# stalled) while its heartbeat thread beats on, always with the same progress mark.
+STUCK_S = 1.0
+STUCK = (_progress(1) + _heartbeat(), _heartbeat())
+STUCK_MESSAGE = re.compile(
+    r"the worker made no progress for \d+ s \(stuck while optimizing, at iteration 1\) and "
+    r"was ended; the result so far stays"
+)
+
+
+def _start_stuck(bpy, session_module, worker, worker_python, tmp_path):
+    frames, beat = STUCK
+    worker.python = _fake_python(tmp_path, worker_python, frames, then_sleep=300, beat=beat)
+    worker.hang_timeout_s = STUCK_S
+    return session_module.Session.start(bpy.context, [_sphere(bpy)], worker)
+
+
+def test_a_worker_that_beats_but_makes_no_progress_is_ended_as_stuck(
+    bpy, scene, session_module, worker, worker_python, tmp_path
+):
+    """Its heartbeat keeps coming, so it is not silent; its mark does not move: the panel's
+    pumping ends the run within the timeout, saying where the worker was stuck."""
+    session = _start_stuck(bpy, session_module, worker, worker_python, tmp_path)
+    pid = session.worker.pid
+    taken = _pump_until_ended(session, STUCK_S + SLACK_S)
+    assert session.status.state == "failed", session.status.message
+    assert STUCK_MESSAGE.search(session.status.message), session.status.message
+    assert taken >= STUCK_S - 0.2
+    assert wait_dead(pid)
+
+
+def test_headless_blocking_runs_end_on_a_stuck_worker_too(
+    bpy, scene, session_module, worker, worker_python, tmp_path
+):
+    session = _start_stuck(bpy, session_module, worker, worker_python, tmp_path)
+    start = time.monotonic()
+
+    def on_status(status):  # a run that is never ended fails here instead of hanging
+        assert time.monotonic() - start < STUCK_S + SLACK_S, status.message
+
+    status = session.run_blocking(on_status)
+    assert time.monotonic() - start >= STUCK_S - 0.2
+    assert status.state == "failed" and STUCK_MESSAGE.search(status.message), status.message
+
+
+@pytest.mark.parametrize(
+    ("beat", "expected"),
+    [
+        (_frame({"type": "heartbeat"}), "heartbeat message lacks 'phase'"),
+        (_heartbeat(phase="two\nlines"), "'phase' must be a printable string"),
+        (_heartbeat(count=-1), "'count' must be an integer in 0.."),
+    ],
+    ids=["no-fields", "phase", "count"],
+)
+def test_a_malformed_heartbeat_ends_the_run_with_a_message(
+    bpy, scene, session_module, worker, worker_python, tmp_path, beat, expected
+):
+    worker.python = _fake_python(tmp_path, worker_python, _progress(1) + beat)
+    session = session_module.Session.start(bpy.context, [_sphere(bpy)], worker)
+    _pump_until_ended(session, 30)
+    assert session.status.state == "failed"
+    assert "the worker sent a malformed 'heartbeat' message" in session.status.message
+    assert expected in session.status.message and "Traceback" not in session.status.message
 
 
 # --------------------------------------------------------------------------------------------
