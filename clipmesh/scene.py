@@ -218,10 +218,16 @@ class Scene:
     negatives: list[Target] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        if not self.objects:
+        if not isinstance(self.objects, list | tuple) or not self.objects:
             raise ValueError("the scene has no objects")
+        if not all(isinstance(o, SceneObject) for o in self.objects):
+            raise ValueError("the scene's objects must be SceneObjects")
         if not isinstance(self.prompt, str):
             raise ValueError("the prompt must be a string")
+        for what in ("images", "negatives"):
+            if not isinstance(getattr(self, what), list | tuple):
+                raise ValueError(f"the scene: its {what} must be a list of Targets, got "
+                                 f"{_shown(getattr(self, what))}")  # fmt: skip
         self.images, self.negatives = list(self.images), list(self.negatives)
         try:
             check_targets(self.images, self.negatives)

@@ -69,6 +69,8 @@ class Target:
     label: str = ""
 
     def __post_init__(self) -> None:
+        if not isinstance(self.label, str):
+            raise ValueError(f"target: its label must be a string, got {type(self.label).__name__}")
         name = f" {self.label!r}" if self.label else ""
         if (self.text is None) == (self.image is None):
             raise ValueError(f"target{name}: give a text or an image")
@@ -113,6 +115,8 @@ def _checked_image(image: np.ndarray, name: str) -> np.ndarray:
             f"image{name} is {image.shape[1]}x{image.shape[0]}, over {MAX_IMAGE_SIDE} pixels "
             "a side (prepare_image shrinks it)"
         )
+    if image.dtype.kind not in "biuf":
+        raise ValueError(f"image{name} must hold numbers, got {image.dtype} values")
     image = np.ascontiguousarray(image, dtype=np.float32)
     if not np.isfinite(image).all() or image.min() < 0 or image.max() > 1:
         raise ValueError(f"image{name} must hold finite values in [0, 1]")

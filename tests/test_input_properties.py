@@ -73,6 +73,34 @@ def test_a_target_weight_is_in_its_range_or_refused_by_name(weight):
     assert type(target.weight) is float and 0 < target.weight <= MAX_WEIGHT
 
 
+IMAGES = st.one_of(
+    ANY,
+    st.sampled_from([np.zeros((4, 4, 3)), np.full((2, 2, 3), np.nan), np.ones((3, 3)), "a.png"]),
+)
+
+
+@SETTINGS
+@given(text=ANY, image=IMAGES, label=ANY)
+def test_a_target_is_a_text_or_an_image_or_refused_as_a_target(text, image, label):
+    try:
+        target = Target(text=text, image=image, label=label)
+    except ValueError as error:
+        assert str(error).startswith(("target", "image")), str(error)
+        return
+    assert (target.text is None) != (target.image is None)
+    assert target.text is None or (isinstance(target.text, str) and target.text.strip())
+
+
+@SETTINGS
+@given(field=st.sampled_from(["objects", "prompt", "images", "negatives"]), value=ANY)
+def test_a_scene_field_is_taken_or_refused_by_name(field, value):
+    scene = dict(objects=[SceneObject("tet", **TETRAHEDRON)], prompt="a pyramid")
+    try:
+        Scene(**{**scene, field: value})
+    except ValueError as error:
+        assert any(word in str(error) for word in (field, "object", "prompt")), str(error)
+
+
 TETRAHEDRON = dict(
     vertices=np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]),
     faces=np.array([[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]]),
