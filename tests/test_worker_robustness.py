@@ -433,7 +433,7 @@ def test_an_error_goes_out_whatever_its_message_holds():
 
 
 # --------------------------------------------------------------------------------------------
-# Values a client may send that no check used to name: refused by name, before any work
+# Values of the wrong type or past any sense: refused by name, before any work
 
 ONE_POINT = np.zeros_like(sphere_object().vertices)  # the optimized sphere, collapsed
 FAR = plane_object().vertices.copy()  # the frozen ground, one corner far away
