@@ -130,7 +130,8 @@ class SceneObject:
         if np.linalg.cond(self.transform[:3, :3]) > MAX_CONDITION:
             # Flat in world space: no normals to shade, no area for the guidance to see.
             raise ValueError("its transform is singular (a zero scale?); fix or apply its scale")
-        for space, points in (("", self.vertices), (" in world space", self.world_vertices())):
+        world = self.world_vertices()
+        for space, points in (("", self.vertices), (" in world space", world)):
             beyond = np.flatnonzero((np.abs(points) > MAX_COORDINATE).any(axis=1))
             if len(beyond):
                 raise ValueError(
@@ -154,14 +155,10 @@ class SceneObject:
             )
         if self.prompt is not None and not isinstance(self.prompt, str):
             raise ValueError("its prompt must be a string or None")
-        for what in ("images", "negatives"):
-            if not isinstance(getattr(self, what), list | tuple):
-                raise ValueError(f"its {what} must be a list of Targets, got "
-                                 f"{_shown(getattr(self, what))}")  # fmt: skip
-        self.images, self.negatives = list(self.images), list(self.negatives)
         check_targets(self.images, self.negatives)
+        self.images, self.negatives = list(self.images), list(self.negatives)
         if not self.frozen:
-            used = self.world_vertices()[self.face_vertex_mask()]
+            used = world[self.face_vertex_mask()]
             extent = float((used.max(0) - used.min(0)).max())
             if extent < MIN_EXTENT:
                 raise ValueError(
@@ -224,15 +221,11 @@ class Scene:
             raise ValueError("the scene's objects must be SceneObjects")
         if not isinstance(self.prompt, str):
             raise ValueError("the prompt must be a string")
-        for what in ("images", "negatives"):
-            if not isinstance(getattr(self, what), list | tuple):
-                raise ValueError(f"the scene: its {what} must be a list of Targets, got "
-                                 f"{_shown(getattr(self, what))}")  # fmt: skip
-        self.images, self.negatives = list(self.images), list(self.negatives)
         try:
             check_targets(self.images, self.negatives)
         except ValueError as error:
             raise ValueError(f"the scene: {error}") from None
+        self.images, self.negatives = list(self.images), list(self.negatives)
         if not self.prompt.strip() and not self.images:
             raise ValueError("the prompt is empty (give a prompt or a reference image)")
         names = [o.name for o in self.objects]
@@ -306,16 +299,15 @@ def _array(value: object, dtype: type | None, what: str) -> np.ndarray:
     """``value`` as a numeric array of ``dtype`` (None: its own); ValueError naming ``what``
     for anything that is not numbers (a string, a dict, ragged lists), or integers for
     integers."""
-    if isinstance(value, str | bytes | dict | set | frozenset) or value is None:
-        raise ValueError(f"{what} must be a numeric array, got {_shown(value)}")
     try:
-        array = np.asarray(value)
-        if array.dtype.kind not in "biuf" or (dtype is np.int64 and array.dtype.kind == "f"):
-            raise TypeError(array.dtype)
-        return array if dtype is None else array.astype(dtype)
-    except (TypeError, ValueError, OverflowError):
+        array = np.asarray(value)  # strings, dicts, None: dtypes of no number kind
+    except (TypeError, ValueError, OverflowError):  # ragged lists, ints past int64
+        array = None
+    kinds = "biu" if dtype is np.int64 else "biuf"
+    if array is None or array.dtype.kind not in kinds:
         kind = "an integer" if dtype is np.int64 else "a numeric"
-        raise ValueError(f"{what} must be {kind} array, got {_shown(value)}") from None
+        raise ValueError(f"{what} must be {kind} array, got {_shown(value)}")
+    return array if dtype is None else array.astype(dtype)
 
 
 def _map(image: np.ndarray | None, channels: int, what: str) -> np.ndarray | None:

@@ -130,6 +130,8 @@ def check_targets(images: Sequence[Target], negatives: Sequence[Target]) -> None
         ValueError: naming the list.
     """
     for what, targets in (("images", images), ("negatives", negatives)):
+        if not isinstance(targets, list | tuple):
+            raise ValueError(f"its {what} must be a list of Targets, got {type(targets).__name__}")
         if not all(isinstance(t, Target) for t in targets):
             raise ValueError(f"its {what} must be Target objects")
         if len(targets) > MAX_TARGETS:

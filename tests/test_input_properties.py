@@ -124,7 +124,8 @@ ARRAYS = st.one_of(
 def test_a_scene_object_field_is_taken_or_refused_naming_the_object(name, value):
     try:
         obj = SceneObject("tet", **{**TETRAHEDRON, name: value})
-        Scene([obj], "a pyramid") if not obj.frozen else None
+        if not obj.frozen:  # a scene needs something to optimize
+            Scene([obj], "a pyramid")
     except ValueError as error:
         assert str(error).startswith("object 'tet': "), str(error)
         return

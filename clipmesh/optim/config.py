@@ -57,7 +57,9 @@ class Choice:
         if self.pattern is not None:
             parts.append(f"a match of {self.pattern!r}")
         if not parts:
-            return f"a string of 1 to {self.max_length} characters"
+            parts = [f"a string of 1 to {self.max_length} characters"]
+        if self.optional:
+            parts.append("None")
         return parts[0] if len(parts) == 1 else f"{', '.join(parts[:-1])} or {parts[-1]}"
 
     def check(self, name: str, value: object) -> str | None:
@@ -68,8 +70,7 @@ class Choice:
                 return value
             if value in self.values or (self.pattern and re.fullmatch(self.pattern, value)):
                 return value
-        optional = " or None" if self.optional else ""
-        raise ValueError(f"{name} must be {self.describe()}{optional}, got {value!r}")
+        raise ValueError(f"{name} must be {self.describe()}, got {value!r}")
 
 
 @dataclass(frozen=True)

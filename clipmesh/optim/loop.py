@@ -509,7 +509,7 @@ def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.T
             continue
         prompt = state.obj.prompt
         with torch.no_grad():
-            points = state.rendered_points()[0][state.faces.unique()]  # what renders
+            points = state.rendered_points()[0][state.face_vertices]
             low, high = points.min(0).values, points.max(0).values
             own_centre = ((low + high) / 2).cpu().numpy()
             own_radius = float((points - (low + high) / 2).norm(dim=1).max())

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -219,6 +220,11 @@ class ObjectState:
         if size not in self._fills:
             self._fills[size] = TexelFill.build(self.faces, self.uvs, self.uv_faces, *size)
         return self._fills[size]
+
+    @functools.cached_property
+    def face_vertices(self) -> torch.Tensor:
+        """[m] int64: the rendered mesh's vertices some face uses (what renders), once."""
+        return self.faces.unique()
 
     def rendered_points(self, world: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Positions and unit normals [N,3] of the rendered mesh, in world (or object)

@@ -10,6 +10,7 @@ not with clipmesh.protocol, so that the malformed ones really are malformed.
 import json
 import os
 import signal
+import stat
 import struct
 import sys
 import threading
@@ -112,6 +113,16 @@ def waits() -> None:
 
 
 ACTIONS = {"killed": killed, "stray_output": stray_output, "stuck": stuck, "waits": waits}
+
+
+def launcher(folder, worker_python: str, case: str) -> str:
+    """An executable in ``folder`` (a pathlib.Path) that, run as the worker's Python, runs this
+    script's ``case`` with ``worker_python``: what the tests set as the worker settings'
+    Python."""
+    script = folder / f"fake-python-{case}"
+    script.write_text(f'#!/bin/sh\nexec "{worker_python}" "{os.path.abspath(__file__)}" {case}\n')
+    script.chmod(script.stat().st_mode | stat.S_IEXEC)
+    return str(script)
 
 
 if __name__ == "__main__":

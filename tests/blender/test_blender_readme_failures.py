@@ -9,12 +9,11 @@ and the probe would have said on such a machine. No torch here.
 """
 
 import importlib
-import stat
 import time
 from pathlib import Path
 
 import pytest
-from fake_worker import LOG_LINES
+from fake_worker import LOG_LINES, launcher
 from readme_table import BLENDER, Triggers
 from scenes import small_run_scene
 
@@ -44,10 +43,8 @@ def scene(bpy, extension):
 
 def fake_worker(tmp_path: Path, worker_python: str, case: str):
     """Worker settings whose "Python" runs ``fake_worker.py case``."""
-    script = tmp_path / f"fake-python-{case}"
-    script.write_text(f'#!/bin/sh\nexec "{worker_python}" "{HERE / "fake_worker.py"}" {case}\n')
-    script.chmod(script.stat().st_mode | stat.S_IEXEC)
-    return addon_module("worker_env").WorkerSettings(str(script), "", True, "")
+    python = launcher(tmp_path, worker_python, case)
+    return addon_module("worker_env").WorkerSettings(python, "", True, "")
 
 
 def cube(bpy, name: str):

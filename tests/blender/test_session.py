@@ -10,10 +10,10 @@ faces) for the rendered mesh at level 1.
 import importlib
 import os
 import signal
-import stat
 import time
 from pathlib import Path
 
+import fake_worker
 import numpy as np
 import pytest
 from scenes import small_run_scene, textured_floor
@@ -213,13 +213,6 @@ def test_killed_worker_is_reported_and_the_scene_stays_consistent(
     assert sphere.data == original
 
 
-def _fake_worker(tmp_path, worker_python, case) -> str:
-    script = tmp_path / "fake-python"
-    script.write_text(f'#!/bin/sh\nexec "{worker_python}" "{HERE / "fake_worker.py"}" {case}\n')
-    script.chmod(script.stat().st_mode | stat.S_IEXEC)
-    return str(script)
-
-
 @pytest.mark.parametrize(
     ("case", "reason"),
     [
@@ -234,7 +227,7 @@ def test_malformed_frames_are_refused_with_a_clear_error(
 ):
     sphere = _sphere(bpy, level=0)
     original = sphere.data
-    worker.python = _fake_worker(tmp_path, worker_python, case)
+    worker.python = fake_worker.launcher(tmp_path, worker_python, case)
     session, status = _run(session_module, bpy, [sphere], worker)
     assert status.state == "failed"
     assert "malformed frame" in status.message and reason in status.message, status.message

@@ -18,6 +18,7 @@ import subprocess
 import sys
 import time
 
+import fake_worker
 import numpy as np
 import pytest
 from extension import ROOT
@@ -86,28 +87,15 @@ def _heartbeat(phase="optimizing", count=1) -> bytes:
     return _frame({"type": "heartbeat", "phase": phase, "count": count})
 
 
-def _fake_python(
-    tmp_path, worker_python, frames: bytes, then_sleep: float = 30.0, beat: bytes = b""
-) -> str:
-    """An executable that, run as the worker's Python, writes ``frames`` and then sleeps; with
-    ``beat``, a thread of its own writes that frame every 0.1 s meanwhile: a heartbeat thread
-    that goes on while the main thread is blocked."""
-    data, beat_data = tmp_path / "frames.bin", tmp_path / "beat.bin"
+def _fake_python(tmp_path, worker_python, frames: bytes, then_sleep: float = 30.0) -> str:
+    """An executable that, run as the worker's Python, writes ``frames`` and then sleeps."""
+    data = tmp_path / "frames.bin"
     data.write_bytes(frames)
-    beat_data.write_bytes(beat)
     script = tmp_path / "fake_worker_script.py"
     script.write_text(
-        "import sys, threading, time\n"
+        "import sys, time\n"
         f"sys.stdout.buffer.write(open({str(data)!r}, 'rb').read())\n"
         "sys.stdout.buffer.flush()\n"
-        f"beat = open({str(beat_data)!r}, 'rb').read()\n"
-        "def beating():\n"
-        "    while True:\n"
-        "        sys.stdout.buffer.write(beat)\n"
-        "        sys.stdout.buffer.flush()\n"
-        "        time.sleep(0.1)\n"
-        "if beat:\n"
-        "    threading.Thread(target=beating, daemon=True).start()\n"
         f"time.sleep({then_sleep})\n"
     )
     launcher = tmp_path / "fake-python"
@@ -186,10 +174,9 @@ def test_headless_blocking_runs_end_on_a_silent_worker_too(
     assert status.state == "failed" and "stopped responding" in status.message
 
 
-# A worker whose main thread blocks after its first report (a driver deadlock, a download that
-# stalled) while its heartbeat thread beats on, always with the same progress mark.
+# fake_worker.py's "stuck": its main thread blocks after its first report (a driver deadlock,
+# a download that stalled) while its heartbeat thread beats on, always with the same mark.
 STUCK_S = 1.0
-STUCK = (_progress(1) + _heartbeat(), _heartbeat())
 STUCK_MESSAGE = re.compile(
     r"the worker made no progress for \d+ s \(stuck while optimizing, at iteration 1\) and "
     r"was ended; the result so far stays"
@@ -197,8 +184,7 @@ STUCK_MESSAGE = re.compile(
 
 
 def _start_stuck(bpy, session_module, worker, worker_python, tmp_path):
-    frames, beat = STUCK
-    worker.python = _fake_python(tmp_path, worker_python, frames, then_sleep=300, beat=beat)
+    worker.python = fake_worker.launcher(tmp_path, worker_python, "stuck")
     worker.hang_timeout_s = STUCK_S
     return session_module.Session.start(bpy.context, [_sphere(bpy)], worker)
 
