@@ -769,8 +769,10 @@ for req in [a for a in args if "==" in a]:
         sys.exit(1)
     if MODE == "hang":
         child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
-        with open({pids!r}, "w") as f:
+        # Written whole, then renamed: a test that sees the file reads both pids.
+        with open({pids!r} + ".partial", "w") as f:
             json.dump([os.getpid(), child.pid], f)
+        os.replace({pids!r} + ".partial", {pids!r})
         print("Downloading the rest", flush=True)
         time.sleep(120)
 print("Installing collected packages: " + ", ".join(args[-3:]), flush=True)
