@@ -232,7 +232,7 @@ def test_repositioning_moves_along_world_x_and_up_whatever_the_camera():
     plain, _ = training_cameras(Config(reposition=False), 500, generator, np.zeros(3), 1.0)
     move = plain.eye - shifted.eye  # the object's move, seen as the camera's opposite
     assert torch.all(move[:, 1] == 0)
-    limit = 0.32 * 5.0
+    limit = Config().reposition_limit * Config().distance[0]
     assert move[:, [0, 2]].abs().max() <= limit and move[:, [0, 2]].abs().max() > 0.9 * limit
 
 

@@ -15,7 +15,9 @@ from tiny_clip import make_tiny_guidance
 from clipmesh.geometry import grid, uv_sphere
 from clipmesh.maps import island_mask
 from clipmesh.optim import Config
+from clipmesh.optim import loop as loop_module
 from clipmesh.optim.loop import NumericalError, OutOfMemory, generate
+from clipmesh.optim.losses import laplacian_weight
 from clipmesh.optim.preview import render_result
 from clipmesh.optim.state import ObjectState
 from clipmesh.render import (
@@ -244,6 +246,31 @@ def test_other_errors_pass_through_unchanged(guidance):
             small_config(),
             guidance=ExhaustedGuidance(guidance, 2, RuntimeError("a bug")),
         )
+
+
+def test_a_step_taken_again_after_a_non_finite_one_decays_the_laplacian_once(guidance, monkeypatch):
+    """The Laplacian weight of every iteration is the schedule's, whatever was undone: the
+    step taken again after a non-finite one uses that iteration's weight, and the run ends at
+    the weight of its last iteration (one decay per iteration, as the reference's loop)."""
+    weights = []
+    losses = loop_module._losses
+
+    def recording(ctx, mesh, it, laplacian):
+        weights.append((it, laplacian))
+        return losses(ctx, mesh, it, laplacian)
+
+    monkeypatch.setattr(loop_module, "_losses", recording)
+    config = small_config(laplacian_decay=0.05)
+    result = generate(
+        Scene([small_sphere()], "a vase"), config, guidance=FlakyGuidance(guidance, {3})
+    )
+    expected, weight = [], config.laplacian_start
+    for it in range(result.iterations):
+        weight = laplacian_weight(weight, it, config.laplacian_min, config.laplacian_decay)
+        expected.append(weight)
+    # One attempt per iteration but the one undone, which is tried twice at the same weight.
+    assert len(weights) == result.iterations + 1
+    assert [w for it, w in weights] == [expected[it] for it, _ in weights]
 
 
 def test_three_non_finite_steps_in_a_row_stop_with_the_last_good_state(guidance):

@@ -2,7 +2,8 @@
 
 The fixture was made by tools/make_prior_fixture.py in a throwaway environment; it holds two
 small reference priors' state dicts (the main one: the paper's options; "alt": learned time
-embedding, normformer, noise prediction), fixed inputs and the reference's outputs for them.
+embedding, normformer, noise prediction), fixed inputs and the reference's outputs for them,
+among them its sampling as CLIP-Mesh calls it, with the conditioning drops it drew.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from clipmesh.guidance.prior import DiffusionPrior, PriorConfig
+from clipmesh.guidance.prior import SAMPLING_COND_DROP_PROB, DiffusionPrior, PriorConfig
+from clipmesh.guidance.prior_targets import PriorTargets
 
 FIXTURE = Path(__file__).parent / "data" / "prior_fixture.pt"
 TOL = {"atol": 1e-5, "rtol": 1e-5}
@@ -130,13 +132,111 @@ def test_diffusion_quantities_match_reference(fixture: dict, name: str) -> None:
 
 @pytest.mark.parametrize("name", VARIANTS)
 def test_ancestral_sampling_matches_reference(fixture: dict, name: str) -> None:
+    """The options: the conditioning kept at every step, best of two chains per text (the
+    reference's loop with ``cond_drop_prob=0``, then its ``sample()``'s choice)."""
     var = _variant(fixture, name)
     prior, inp, out = _load(fixture, name), var["inputs"], var["outputs"]
     g = torch.Generator().manual_seed(int(inp["sample_seed"]))
     got = prior.sample(
-        inp["text_embed"], generator=g, num_samples_per_batch=int(inp["sample_candidates"])
+        inp["text_embed"],
+        generator=g,
+        num_samples_per_batch=int(inp["sample_candidates"]),
+        cond_drop_prob=0.0,
     )
     torch.testing.assert_close(got, out["sample"], atol=1e-4, rtol=1e-4)
+
+
+def _record_drops(prior: DiffusionPrior) -> list[torch.Tensor]:
+    """Spy on the network: the keep flags (B,) of each call, in order."""
+    kept: list[torch.Tensor] = []
+    forward = prior.net.forward
+
+    def recording(x_t, t, text_embed, keep, *args, **kwargs):
+        kept.append(keep.clone())
+        return forward(x_t, t, text_embed, keep, *args, **kwargs)
+
+    prior.net.forward = recording  # type: ignore[method-assign]
+    return kept
+
+
+@pytest.mark.parametrize("name", VARIANTS)
+@pytest.mark.parametrize("chains", ["one", "batch"])
+def test_default_sampling_is_clipmesh_draw_for_draw(fixture: dict, name: str, chains: str) -> None:
+    """``sample``'s defaults are CLIP-Mesh's call of the reference's ``p_sample_loop``: one
+    chain per text (loop.py samples shape (1, 512)), the network's default conditioning drop
+    at every step, the same random numbers in the same order from the same seed."""
+    var = _variant(fixture, name)
+    prior, inp, out = _load(fixture, name), var["inputs"], var["outputs"]
+    expected, expected_kept = out[f"clipmesh_{chains}"], out[f"clipmesh_{chains}_kept"]
+    text = torch.nn.functional.normalize(inp["text_embed"], dim=-1)[: expected.shape[0]]
+    kept = _record_drops(prior)
+    g = torch.Generator().manual_seed(int(inp["clipmesh_seed"]))
+    got = prior.sample(text, generator=g)
+    assert torch.equal(torch.stack(kept), expected_kept)  # every drop decision, step by step
+    torch.testing.assert_close(got * prior.image_embed_scale, expected, atol=1e-4, rtol=1e-4)
+
+
+def test_the_reference_drops_the_conditioning_in_a_fifth_of_its_steps(fixture: dict) -> None:
+    """What the recorded draws show (the reference's network default, 0.2): some steps of
+    each chain are unconditioned, and the unconditioned output differs."""
+    assert SAMPLING_COND_DROP_PROB == 0.2
+    kept = torch.cat(
+        [
+            _variant(fixture, name)["outputs"][f"clipmesh_{chains}_kept"].flatten()
+            for name in VARIANTS
+            for chains in ("one", "batch")
+        ]
+    )
+    dropped = 1 - kept.float().mean()
+    # (100 + 50 steps) x (1 + 3) chains: a binomial(600, 0.2) share lies within 0.2 +- 0.049
+    # (3 sigma).
+    assert kept.numel() == 600 and abs(float(dropped) - 0.2) < 0.049
+    # Had the conditioning been kept throughout, the chain would have ended elsewhere.
+    prior, inp, out = _load(fixture, "main"), fixture["inputs"], fixture["outputs"]
+    text = torch.nn.functional.normalize(inp["text_embed"], dim=-1)
+    g = torch.Generator().manual_seed(int(inp["clipmesh_seed"]))
+    always = prior.sample(text, generator=g, cond_drop_prob=0.0) * prior.image_embed_scale
+    assert not torch.allclose(always, out["clipmesh_batch"], atol=1e-2)
+
+
+def test_drop_share_over_many_chains(fixture: dict) -> None:
+    """The drops are independent per chain and step, at the given probability."""
+    prior = _load(fixture, "alt")
+    kept = _record_drops(prior)
+    text = fixture["alt"]["inputs"]["text_embed"][:1].expand(64, -1)
+    prior.sample(text, generator=torch.Generator().manual_seed(0), cond_drop_prob=0.3)
+    flags = torch.stack(kept)  # (50 steps, 64 chains)
+    assert flags.shape == (50, 64)
+    # 3200 decisions: within 0.3 +- 0.025 (3 sigma), per-chain shares not all alike.
+    assert abs(float(1 - flags.float().mean()) - 0.3) < 0.025
+    assert (1 - flags.float().mean(0)).std() > 0.03
+    kept.clear()
+    prior.sample(text, generator=torch.Generator().manual_seed(0), cond_drop_prob=0.0)
+    assert all(bool(k.all()) for k in kept)
+
+
+class _FixedText:
+    """Stands in for the guidance: one CLIP model, named, whose text embedding is given."""
+
+    def __init__(self, name: str, embedding: torch.Tensor) -> None:
+        self.names, self.embedding = [name], embedding
+
+    def encode_text(self, prompts) -> list[torch.Tensor]:
+        return [self.embedding.expand(len(prompts), -1)]
+
+
+def test_prior_targets_are_clipmeshs_target(fixture: dict, tmp_path: Path) -> None:
+    """The optimizer's target (PriorTargets' defaults, the paper preset's path) is the
+    direction of the reference's one chain for the prompt, at the run's seed."""
+    prior, inp, out = _load(fixture, "main"), fixture["inputs"], fixture["outputs"]
+    text = torch.nn.functional.normalize(inp["text_embed"][:1], dim=-1)
+    targets = PriorTargets(
+        prior, "ViT-B-32", _FixedText("ViT-B-32", text), seed=int(inp["clipmesh_seed"]),
+        cache_dir=tmp_path,
+    )  # fmt: skip
+    got = targets.sample("a prompt")
+    expected = torch.nn.functional.normalize(out["clipmesh_one"][0], dim=-1)
+    torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
 
 
 def test_checkpoint_roundtrip(fixture: dict, tmp_path: Path) -> None:
@@ -193,16 +293,17 @@ def test_samplers_shape_and_determinism(fixture: dict, sampler: str) -> None:
 
 
 def test_ddim_eta0_is_deterministic_given_x_T(fixture: dict) -> None:
-    """With eta = 0 the per-step draws are unused: only x_T (the first draw) matters."""
+    """With eta = 0 and the conditioning kept the per-step draws are unused: only x_T (the
+    first draw) matters."""
     prior = _load(fixture, "main")
     text = fixture["inputs"]["text_embed"]
     g1 = torch.Generator().manual_seed(3)
-    a = prior.sample_ddim(text, steps=7, generator=g1, num_samples_per_batch=1)
+    a = prior.sample_ddim(text, steps=7, generator=g1, cond_drop_prob=0.0)
     g2 = torch.Generator().manual_seed(3)
     x_t = prior._init_noise((text.shape[0], prior.cfg.dim), g2)  # consume the same x_T
     g2.manual_seed(999)  # different later draws
     prior._init_noise = lambda shape, generator: x_t  # type: ignore[method-assign]
-    b = prior.sample_ddim(text, steps=7, generator=g2, num_samples_per_batch=1)
+    b = prior.sample_ddim(text, steps=7, generator=g2, cond_drop_prob=0.0)
     torch.testing.assert_close(a, b, atol=1e-6, rtol=1e-6)
 
 

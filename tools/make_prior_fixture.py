@@ -4,7 +4,10 @@ This script is NOT part of the engine and never runs in the project's environmen
 does not depend on dalle2-pytorch. It runs once, in a throwaway virtual environment, to record
 the state dict and outputs of the reference ``DiffusionPrior`` at a small configuration, so that
 ``tests/test_prior.py`` can check that ``clipmesh.guidance.prior`` loads the same state dict
-unchanged (strict) and computes the same values.
+unchanged (strict) and computes the same values. That includes the sampling as CLIP-Mesh's
+``loop.py`` calls it (``p_sample_loop`` with ``text_cond = dict(text_embed=...)``, so the
+network's default conditioning drop applies), from a seeded global generator, with the drop
+decisions it drew. The models are small so that the file stays small (under 200 KB).
 
 How to run (versions used to make the committed fixture)::
 
@@ -118,6 +121,33 @@ def _build(ref: types.ModuleType, config: dict, seed: int) -> torch.nn.Module:
     return prior.eval()
 
 
+def _sample_as_clipmesh(
+    ref: types.ModuleType, prior: torch.nn.Module, text_embed: torch.Tensor, seed: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """CLIP-Mesh's draw (``loop.py``: ``p_sample_loop((1, 512), text_cond=dict(text_embed=...))``)
+    for each row of ``text_embed`` (B, d), the global generator seeded with ``seed``.
+
+    Returns the chains' final (scaled) embeddings (B, d) and the keep decisions (T, B) bool
+    that the network's ``prob_mask_like`` drew at each step, in sampling order (t = T-1 first).
+    """
+    kept: list[torch.Tensor] = []
+    draw = ref.prob_mask_like
+
+    def recording(shape, prob, device):
+        mask = draw(shape, prob, device)
+        kept.append(mask.clone())
+        return mask
+
+    ref.prob_mask_like = recording
+    try:
+        torch.manual_seed(seed)
+        shape = tuple(text_embed.shape)
+        chains = prior.p_sample_loop(shape, text_cond={"text_embed": text_embed}).clone()
+    finally:
+        ref.prob_mask_like = draw
+    return chains, torch.stack(kept)
+
+
 def _record(ref: types.ModuleType, prior: torch.nn.Module, config: dict, seed: int) -> dict:
     """Inputs and reference outputs of one prior (all float32 tensors, CPU)."""
     g = torch.Generator().manual_seed(seed)
@@ -134,6 +164,7 @@ def _record(ref: types.ModuleType, prior: torch.nn.Module, config: dict, seed: i
         "text_mask": torch.arange(n_enc)[None, :] < torch.tensor([[n_enc], [3], [1]]),
         "sample_seed": torch.tensor(1234),
         "sample_candidates": torch.tensor(2),
+        "clipmesh_seed": torch.tensor(99),  # CLIP-Mesh's configs/paper.yml seed
     }
     ti, x_t, t = inputs["text_embed"], inputs["x_t"], inputs["t"]
     out: dict[str, torch.Tensor] = {}
@@ -181,17 +212,26 @@ def _record(ref: types.ModuleType, prior: torch.nn.Module, config: dict, seed: i
     cands = (loop / prior.image_embed_scale).reshape(b, r, d)
     sims = torch.nn.functional.cosine_similarity(cands, ti[:, None, :], dim=-1)
     out["sample"] = cands[torch.arange(b), sims.argmax(dim=1)]
+
+    # The sampling as CLIP-Mesh calls it, on unit text embeddings as CLIP gives them: one chain
+    # of shape (1, d), exactly loop.py's call, and one chain per text of a batch of three.
+    unit = torch.nn.functional.normalize(ti, dim=-1)
+    seed_clipmesh = int(inputs["clipmesh_seed"])
+    one, one_kept = _sample_as_clipmesh(ref, prior, unit[:1], seed_clipmesh)
+    out["clipmesh_one"], out["clipmesh_one_kept"] = one, one_kept
+    batch, batch_kept = _sample_as_clipmesh(ref, prior, unit, seed_clipmesh)
+    out["clipmesh_batch"], out["clipmesh_batch_kept"] = batch, batch_kept
     return {"inputs": inputs, "outputs": out}
 
 
 def main() -> None:
     ref = _import_reference()
     config = {
-        "dim": 64,
+        "dim": 16,
         "depth": 2,
-        "dim_head": 48,  # > 32, so rotary embeddings cover only part of each head, as at 64
-        "heads": 4,
-        "ff_mult": 4,
+        "dim_head": 36,  # > 32, so rotary embeddings cover only part of each head, as at 64
+        "heads": 2,
+        "ff_mult": 2,
         "normformer": False,
         "learned_time_embedding": False,  # the paper's setting: sinusoidal + MLP
         "timesteps": 100,
@@ -216,7 +256,7 @@ def main() -> None:
     # prediction.
     alt_config = {
         **config,
-        "dim": 32,
+        "dim": 16,
         "depth": 1,
         "dim_head": 16,
         "heads": 2,
@@ -239,7 +279,7 @@ def main() -> None:
     OUT.parent.mkdir(parents=True, exist_ok=True)
     torch.save(fixture, OUT)
     torch.load(OUT, weights_only=True)  # the tests load it this way: tensors and plain types only
-    print(f"wrote {OUT} ({OUT.stat().st_size / 1e6:.2f} MB)")
+    print(f"wrote {OUT} ({OUT.stat().st_size / 1e3:.0f} KB)")
     for key in fixture["model"]:
         print(key, tuple(fixture["model"][key].shape))
 

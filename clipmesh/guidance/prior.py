@@ -18,6 +18,12 @@ Conventions (shared with the reference, since the weights were trained with them
   x_0 (``predict_x_start``, the paper's choice) or the noise.
 - Classifier-free guidance drops the conditioning by masking the text tokens out of attention;
   every attention layer has a learned null key/value that any token can always attend to.
+- Sampling is the reference's ``p_sample_loop`` as CLIP-Mesh calls it: one chain per text
+  embedding, whose network call keeps the network's default conditioning-drop probability
+  (``SAMPLING_COND_DROP_PROB``), so each step of each chain is unconditioned at random. The
+  random numbers are drawn in the reference's order (x_T; then per step one uniform per chain
+  for the drop, one normal per entry for the noise), so a generator seeded as the reference's
+  global one gives its chain, draw for draw.
 
 Shapes below: B batch, d = dim = image_embed_dim, N text-encoding tokens, T diffusion steps.
 """
@@ -37,6 +43,12 @@ from torch import Tensor, nn
 from .. import liveness
 
 logger = logging.getLogger(__name__)
+
+#: The probability that a sampling step of a chain ignores its text. dalle2-pytorch 0.1.9's
+#: ``DiffusionPrior.p_mean_variance`` calls its network without a ``cond_drop_prob``, so the
+#: network's default of 0.2 applies (not the prior's ``cond_drop_prob``, a training setting):
+#: the targets CLIP-Mesh optimized toward were drawn with a fifth of the steps unconditioned.
+SAMPLING_COND_DROP_PROB = 0.2
 
 
 @dataclass
@@ -500,20 +512,33 @@ class DiffusionPrior(nn.Module):
         x_t: Tensor,
         t: Tensor,
         text_embed: Tensor,
-        cond_drop: bool = False,
+        cond_drop: bool | Tensor = False,
         text_encodings: Tensor | None = None,
         text_mask: Tensor | None = None,
     ) -> Tensor:
         """Network output (B, d) for scaled x_t (B, d) at steps t (B,): x_0 if
-        ``cfg.predict_x_start`` else the noise. ``cond_drop`` gives the unconditional output."""
-        keep = torch.full((x_t.shape[0],), not cond_drop, dtype=torch.bool, device=x_t.device)
+        ``cfg.predict_x_start`` else the noise. ``cond_drop`` True gives the unconditional
+        output; a (B,) bool tensor drops the conditioning of the rows where it is True."""
+        if isinstance(cond_drop, Tensor):
+            keep = ~cond_drop.to(device=x_t.device, dtype=torch.bool)
+        else:
+            keep = torch.full((x_t.shape[0],), not cond_drop, dtype=torch.bool, device=x_t.device)
         return self.net(x_t, t, text_embed, keep, text_encodings, text_mask)
 
     def predict_guided(
-        self, x_t: Tensor, t: Tensor, text_embed: Tensor, cond_scale: float = 1.0, **text: Any
+        self,
+        x_t: Tensor,
+        t: Tensor,
+        text_embed: Tensor,
+        cond_scale: float = 1.0,
+        cond_drop: bool | Tensor = False,
+        **text: Any,
     ) -> Tensor:
-        """Classifier-free guidance: null + cond_scale (cond - null); cond_scale 1 = cond."""
-        cond = self.predict(x_t, t, text_embed, **text)
+        """Classifier-free guidance: null + cond_scale (cond - null); cond_scale 1 = cond.
+
+        ``cond_drop`` as in ``predict``, for the conditional output: a dropped row's output is
+        the unconditional one whatever the scale."""
+        cond = self.predict(x_t, t, text_embed, cond_drop=cond_drop, **text)
         if cond_scale == 1.0:
             return cond
         null = self.predict(x_t, t, text_embed, cond_drop=True, **text)
@@ -553,12 +578,37 @@ class DiffusionPrior(nn.Module):
         times = torch.linspace(big_t - 1, 0, steps, dtype=torch.float64).round().long()
         return torch.unique_consecutive(times).to(self.betas.device)
 
+    def _draw_drops(
+        self, batch: int, cond_drop_prob: float, generator: torch.Generator | None
+    ) -> bool | Tensor:
+        """Which of ``batch`` chains take this step unconditioned: a (B,) bool tensor, or a
+        bool for all of them.
+
+        Drawn as the reference's ``prob_mask_like``: one float32 uniform per chain, kept where
+        it is below 1 - ``cond_drop_prob``; a probability of 0 or 1 draws nothing.
+        """
+        if not 0.0 <= cond_drop_prob <= 1.0:
+            raise ValueError(f"cond_drop_prob must be in [0, 1], got {cond_drop_prob}")
+        keep_prob = 1 - cond_drop_prob
+        if keep_prob == 1:
+            return False
+        if keep_prob == 0:
+            return True
+        device = generator.device if generator is not None else self.betas.device
+        uniform = torch.rand(batch, generator=generator, device=device, dtype=torch.float32)
+        return ~(uniform < keep_prob).to(self.betas.device)
+
     def _candidates(self, text_embed: Tensor, n: int) -> Tensor:
+        if n < 1:
+            raise ValueError(f"num_samples_per_batch must be at least 1, got {n}")
         return text_embed.repeat_interleave(n, dim=0)
 
     def _select(self, x0: Tensor, text_embed: Tensor, n: int) -> Tensor:
         """Unscale, then per text keep the candidate most cosine-similar to the text embedding
-        (the paper samples 2 and keeps the best). x0 (B n, d) -> (B, d)."""
+        (dalle2-pytorch's ``sample()``, which samples 2 and keeps the best; CLIP-Mesh calls the
+        sampling loop itself, one chain per text). x0 (B n, d) -> (B, d)."""
+        if n == 1:
+            return x0 / self.image_embed_scale
         cands = (x0 / self.image_embed_scale).unflatten(0, (-1, n))
         sims = F.cosine_similarity(cands, text_embed[:, None].to(cands), dim=-1)
         return cands[torch.arange(cands.shape[0], device=cands.device), sims.argmax(dim=1)]
@@ -576,16 +626,23 @@ class DiffusionPrior(nn.Module):
         steps: int | None = None,
         cond_scale: float = 1.0,
         generator: torch.Generator | None = None,
-        num_samples_per_batch: int = 2,
+        num_samples_per_batch: int = 1,
+        cond_drop_prob: float = SAMPLING_COND_DROP_PROB,
         **text: Any,
     ) -> Tensor:
         """Ancestral (DDPM) sampling. text_embed (B, d) -> unit-scale image embeddings (B, d).
 
-        ``steps`` None = all T steps (the paper's); fewer uses an evenly respaced sub-chain with
-        the betas recomputed from alpha_bar (Nichol & Dhariwal 2021). Random draws, all of shape
-        (B * num_samples_per_batch, d): x_T, then one per step. Unlike dalle2-pytorch 0.1.9,
-        whose sampler calls the network with its default cond_drop_prob of 0.2 and so drops the
-        conditioning at random in a fifth of the steps, the conditioning is always kept here.
+        With the defaults, dalle2-pytorch 0.1.9's ``p_sample_loop`` as CLIP-Mesh calls it: one
+        chain per text, each step unconditioned with probability ``cond_drop_prob``, no
+        guidance scale. ``steps`` None = all T steps (the paper's); fewer uses an evenly
+        respaced sub-chain with the betas recomputed from alpha_bar (Nichol & Dhariwal 2021).
+        ``cond_drop_prob`` 0 keeps the conditioning at every step; ``num_samples_per_batch``
+        n > 1 samples n chains per text and keeps the one closest to the text (dalle2-pytorch's
+        ``sample()``).
+
+        Random draws, in this order, C = B * n chains: x_T (C, d); then per step, the drop
+        (C,) uniforms (none when ``cond_drop_prob`` is 0 or 1) and the noise (C, d), drawn at
+        the last step too, where it is not used, as the reference draws it.
         """
         n = num_samples_per_batch
         cond_text = self._candidates(text_embed, n)
@@ -597,7 +654,9 @@ class DiffusionPrior(nn.Module):
         for i, t_now in enumerate(times.tolist()):
             liveness.mark(liveness.SAMPLING_PRIOR, i)
             t = torch.full((x.shape[0],), t_now, dtype=torch.long, device=x.device)
-            x0 = self._x_start(x, t, self.predict_guided(x, t, cond_text, cond_scale, **text))
+            drop = self._draw_drops(x.shape[0], cond_drop_prob, generator)
+            pred = self.predict_guided(x, t, cond_text, cond_scale, cond_drop=drop, **text)
+            x0 = self._x_start(x, t, pred)
             if full:  # the stored tables, exactly as the reference
                 mean, _, log_var = self.q_posterior(x0, x, t)
             else:
@@ -621,12 +680,14 @@ class DiffusionPrior(nn.Module):
         eta: float = 0.0,
         cond_scale: float = 1.0,
         generator: torch.Generator | None = None,
-        num_samples_per_batch: int = 2,
+        num_samples_per_batch: int = 1,
+        cond_drop_prob: float = SAMPLING_COND_DROP_PROB,
         **text: Any,
     ) -> Tensor:
         """DDIM sampling (Song et al. 2021) over ``steps`` evenly spaced steps: eta 0 is
-        deterministic given x_T, eta 1 with steps = T is the ancestral sampler (same draws, same
-        result up to rounding). text_embed (B, d) -> unit-scale image embeddings (B, d)."""
+        deterministic given x_T and the drops, eta 1 with steps = T is the ancestral sampler
+        (same draws, same result up to rounding). The options and the order of the draws are
+        ``sample``'s. text_embed (B, d) -> unit-scale image embeddings (B, d)."""
         n = num_samples_per_batch
         cond_text = self._candidates(text_embed, n)
         text = {k: self._candidates(v, n) for k, v in text.items() if v is not None}
@@ -636,7 +697,9 @@ class DiffusionPrior(nn.Module):
         for i, t_now in enumerate(times.tolist()):
             liveness.mark(liveness.SAMPLING_PRIOR, i)
             t = torch.full((x.shape[0],), t_now, dtype=torch.long, device=x.device)
-            x0 = self._x_start(x, t, self.predict_guided(x, t, cond_text, cond_scale, **text))
+            drop = self._draw_drops(x.shape[0], cond_drop_prob, generator)
+            pred = self.predict_guided(x, t, cond_text, cond_scale, cond_drop=drop, **text)
+            x0 = self._x_start(x, t, pred)
             a_t = abar[t_now]
             a_p = abar[times[i + 1]] if i + 1 < times.numel() else abar.new_tensor(1.0)
             # Noise implied by x0 (after any clamp), so that the update is consistent with it.
@@ -690,6 +753,7 @@ class DiffusionPrior(nn.Module):
 
 
 __all__ = [
+    "SAMPLING_COND_DROP_PROB",
     "CausalTransformer",
     "DiffusionPrior",
     "DiffusionPriorNetwork",

@@ -18,7 +18,7 @@ import torch
 
 from ..optim.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from .clip import ClipGuidance
-from .prior import DiffusionPrior
+from .prior import SAMPLING_COND_DROP_PROB, DiffusionPrior
 
 __all__ = ["PriorTargets", "default_cache_dir"]
 
@@ -89,6 +89,10 @@ class PriorTargets:
             "samples": self.samples,
             "steps": self.steps,
             "cond_scale": self.cond_scale,
+            # How a chain is drawn (prior.sample's defaults): samples drawn another way are
+            # other samples.
+            "chains_per_sample": 1,
+            "cond_drop_prob": SAMPLING_COND_DROP_PROB,
             "prior": self.prior_id,
             "timesteps": self.prior.num_timesteps,
         }

@@ -112,10 +112,13 @@ class Config:
     elevation_beta: float = 5.0
     fov_deg: tuple[float, float] = (30.0, 90.0)
     distance: tuple[float, float] = (5.0, 12.0)  # in bounding-sphere radii
+    # How a sampled field of view is rendered (render/camera.py): "reference", the reference
+    # code's integer focal length (its objects fill less of the image: the paper's views), or
+    # "exact", the sampled field of view itself.
+    lens: str = "reference"
     # Repositioning: the object moves in the world by up to this fraction of distance[0]
-    # along the horizontal x axis and the up axis (docs/FIDELITY.md: the reference's +-2 at
-    # distance 5, seen through its truncated focal length, is our +-0.32 * 5 = 1.6 radii).
-    reposition_limit: float = 0.32
+    # along the horizontal x axis and the up axis (the reference's dist_min // 2: +-2 at 5).
+    reposition_limit: float = 0.4
     untextured_until: float = 0.5  # fraction of the run with half of each batch flat grey
     texture_filter: str = "linear-mipmap-linear"  # trilinear, as the reference; or "linear"
     # The light's ambient fraction of the albedo: the reference's Lambert has none; the
@@ -147,6 +150,10 @@ class Config:
     # Ablation switches (the paper's Table 2); all on for the full method.
     limit_surface: bool = True  # off: render the control mesh itself
     backgrounds: bool = True  # off: a plain white background
+    # How the backgrounds are made (render/augment.py): "reference", the reference code's
+    # (nearly flat grey noise, smooth checkerboards), or "contrast" (visible noise at every
+    # blur, hard-edged checkerboards: what the shipped offline models were trained on).
+    background_style: str = "reference"
     reposition: bool = True  # off: the object stays centred in the image
     high_res: bool = True  # off: render at the CLIP input size instead of render_res
 
@@ -214,8 +221,11 @@ PRESETS: dict[str, dict] = {
         "untextured_until": 1.0,
         "distance": (3.0, 6.0),
         "fov_deg": (30.0, 60.0),
-        # The paper preset's image-space offsets (mean 0.22 NDC) at these closer views.
+        # The shipped models' views: the exact lens, image-space offsets of mean 0.22 NDC (the
+        # reference's) at these closer views, the backgrounds they were trained on.
+        "lens": "exact",
         "reposition_limit": 0.22,
+        "background_style": "contrast",
         # The shipped models were trained on opaque objects lit with some ambient light.
         "initial_alpha": 0.85,
         "ambient": 0.1,
@@ -239,6 +249,9 @@ FIELD_RULES: dict[str, Number | Choice | Switch] = {
     "layers": Number(int, 1, 8),
     "elevation_max_deg": Number(float, 0.0, 90.0),
     "elevation_beta": Number(float, 0.0, 100.0, open_low=True),
+    # render.camera.LENSES and render.augment.BACKGROUND_STYLES, spelled out here: the
+    # Blender side reads this module without torch.
+    "lens": Choice(("reference", "exact")),
     "reposition_limit": Number(float, 0.0, 10.0),
     "untextured_until": Number(float, 0.0, 1.0),
     "texture_filter": Choice(("linear", "linear-mipmap-linear")),
@@ -257,6 +270,7 @@ FIELD_RULES: dict[str, Number | Choice | Switch] = {
     "prior_cond_scale": Number(float, 0.0, 100.0),
     "limit_surface": Switch(),
     "backgrounds": Switch(),
+    "background_style": Choice(("reference", "contrast")),
     "reposition": Switch(),
     "high_res": Switch(),
     "seed": Number(int, 0, 2**63 - 1),

@@ -326,7 +326,9 @@ class _Loop:
         it = run.iteration
         for group in self.optimizer.param_groups:
             group["lr"] = config.lr * run.lr_scale * lr_factor(it, config.lr_decay)
-        run.laplacian = laplacian_weight(
+        # The schedule's weight for this iteration; kept only once the step is: a step undone
+        # and taken again decays the weight once, not twice.
+        laplacian = laplacian_weight(
             run.laplacian, it, config.laplacian_min, config.laplacian_decay
         )
         mesh = scene_mesh(ctx.states, config)
@@ -336,7 +338,7 @@ class _Loop:
                 tangent_groups(mesh.tris, mesh.uvs, mesh.uv_faces),
             )
         mesh.neighbours, mesh.tangent_groups = self.topology
-        parts = _losses(ctx, mesh, it, run.laplacian)
+        parts = _losses(ctx, mesh, it, laplacian)
         loss = sum(parts.values())
         self.optimizer.zero_grad(set_to_none=True)
         # Stepped before the loss is looked at, even when it is not finite (the step is then
@@ -353,6 +355,7 @@ class _Loop:
             self._undo(it, "loss" if not math.isfinite(loss_value) else "parameters")
             return None
         run.bad_in_a_row = 0
+        run.laplacian = laplacian
         run.losses.append(loss_value)
         run.iteration += 1
         # The checkpoint before the report: a run stopped from the callback can resume here.
@@ -538,8 +541,9 @@ def training_cameras(
     radius: float,
 ) -> tuple[Cameras, torch.Tensor]:
     """n random training views framed on (centre [3], radius) and their light positions
-    [n,3] (CPU): the paper's cameras, moved by the repositioning when it is on, lit from
-    around the direction from the object to each camera (as the reference's light)."""
+    [n,3] (CPU): the paper's cameras through ``config.lens``, moved by the repositioning when
+    it is on, lit from around the direction from the object to each camera (as the
+    reference's light)."""
     cameras = sample_cameras(
         n,
         generator=generator,
@@ -549,6 +553,7 @@ def training_cameras(
         elevation_beta=config.elevation_beta,
         fov=config.fov_deg,
         distance=config.distance,
+        lens=config.lens,
     )
     if config.reposition:
         # The object moves, not the camera's aim: seen from the moved cameras.
@@ -569,7 +574,13 @@ def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> t
         if noise is not None:
             noise.manual_seed(int(torch.randint(2**62, (), generator=generator)))
         background = random_backgrounds(
-            n, res, res, generator, noise_generator=noise, device=device
+            n,
+            res,
+            res,
+            generator,
+            style=config.background_style,
+            noise_generator=noise,
+            device=device,
         )
     else:
         background = torch.ones(1, res, res, 3, device=device)

@@ -16,6 +16,8 @@ import torch.nn.functional as F
 
 __all__ = [
     "BACKGROUND_KINDS",
+    "BACKGROUND_STYLES",
+    "REFERENCE_BLURS",
     "composite",
     "downsample",
     "gaussian_blur",
@@ -24,6 +26,15 @@ __all__ = [
 ]
 
 BACKGROUND_KINDS = ("noise", "checkerboard", "solid")
+#: How each kind is made (``random_backgrounds``): as the reference implementation makes it,
+#: or with the noise's contrast fixed and hard-edged checkerboards.
+BACKGROUND_STYLES = ("reference", "contrast")
+#: The reference's blurs (CLIP-Mesh ``utils/camera.py``: torchvision ``GaussianBlur``), as
+#: (taps, sigma in pixels), one of them equally likely for each noise or checkerboard view.
+REFERENCE_BLURS = ((11, 5.0), (11, 2.0), (5, 5.0), (5, 2.0))
+#: The reference's checkerboards: a board of 5 to 10 cells a side (uniform integers).
+_REFERENCE_CELLS = (5, 10)
+_REFERENCE_TAPS = max(taps for taps, _ in REFERENCE_BLURS)
 
 
 def _blurred_noise(
@@ -59,6 +70,114 @@ def _blurred_noise(
     return images.permute(0, 2, 3, 1)
 
 
+def _keys_cubic(x: torch.Tensor) -> torch.Tensor:
+    """Keys' cubic convolution kernel (a = -0.5), support [-2, 2]: resize_right's ``cubic``."""
+    x = x.abs()
+    near = (1.5 * x - 2.5) * x * x + 1.0
+    far = ((-0.5 * x + 2.5) * x - 4.0) * x + 2.0
+    return torch.where(x <= 1.0, near, torch.where(x < 2.0, far, torch.zeros_like(x)))
+
+
+def _cubic_upsampling(cells: torch.Tensor, size: int, columns: int) -> torch.Tensor:
+    """[k,size,columns] matrices that resize a row of ``cells`` [k] values (zero beyond) to
+    ``size`` pixels as resize_right does by default: pixel o samples the input at
+    ``(o + 0.5) cells / size - 0.5`` (pixel centres aligned) through the Keys cubic, with the
+    input zero-padded, so the outer half cell darkens towards the border."""
+    cells_f = cells.to(torch.float32)[:, None, None]
+    pixels = torch.arange(size, dtype=torch.float32, device=cells.device)[None, :, None]
+    index = torch.arange(columns, dtype=torch.float32, device=cells.device)[None, None, :]
+    weights = _keys_cubic((pixels + 0.5) * cells_f / size - 0.5 - index)
+    return torch.where(index < cells_f, weights, torch.zeros_like(weights))
+
+
+def _reference_blur_taps(blur: torch.Tensor) -> torch.Tensor:
+    """[k,T] taps of each view's blur (an index into ``REFERENCE_BLURS`` [k]), the shorter
+    kernels centred in zeros, so one convolution serves all views."""
+    table = torch.zeros(len(REFERENCE_BLURS), _REFERENCE_TAPS, dtype=torch.float32)
+    for i, (taps, sigma) in enumerate(REFERENCE_BLURS):
+        start = (_REFERENCE_TAPS - taps) // 2
+        table[i, start : start + taps] = gaussian_kernel(taps, sigma)
+    return table.to(blur.device)[blur]
+
+
+def _blur_axis(x: torch.Tensor, taps: torch.Tensor, dim: int) -> torch.Tensor:
+    """[k,C,H,W] blurred along H (``dim`` 2) or W (3) by each view's taps [k,T], T odd.
+
+    Reflect padding (torchvision's ``gaussian_blur``, which the reference used); a side too
+    short to reflect (at most T // 2 pixels) repeats its edge instead. With zero taps outside
+    a shorter kernel the result is that kernel's with its own padding: the reflected pixels
+    it reads are the same.
+    """
+    k, c = x.shape[:2]
+    half = taps.shape[1] // 2
+    mode = "reflect" if x.shape[dim] > half else "replicate"
+    pad = (half, half, 0, 0) if dim == 3 else (0, 0, half, half)
+    shape = (k * c, 1, 1, -1) if dim == 3 else (k * c, 1, -1, 1)
+    weight = taps.to(x.dtype).repeat_interleave(c, dim=0).view(shape)
+    padded = F.pad(x.reshape(1, k * c, *x.shape[2:]), pad, mode=mode)
+    return F.conv2d(padded, weight, groups=k * c).reshape(x.shape)
+
+
+def _reference_backgrounds(
+    n: int,
+    height: int,
+    width: int,
+    generator: torch.Generator,
+    kinds: tuple[str, ...],
+    noise_generator: torch.Generator | None,
+    device: torch.device,
+) -> torch.Tensor:
+    """[n,H,W,3] float32 backgrounds as the reference makes them (``random_backgrounds``)."""
+    gen_device = generator.device
+    choice = torch.randint(len(kinds), (n,), generator=generator, device=gen_device)
+    kind_drawn = torch.tensor([BACKGROUND_KINDS.index(k) for k in kinds], device=gen_device)[choice]
+    # Per view: the board's base colour (3), its second colour or the solid colour (3), the
+    # cell count, the blur; in float64 so that u * 6 never rounds up to 6.
+    u = torch.rand(n, 8, generator=generator, dtype=torch.float64, device=gen_device)
+    cells = _REFERENCE_CELLS[0] + torch.floor(
+        u[:, 6] * (_REFERENCE_CELLS[1] - _REFERENCE_CELLS[0] + 1)
+    )
+    cells = cells.clamp_max(_REFERENCE_CELLS[1]).long()
+    blur = torch.floor(u[:, 7] * len(REFERENCE_BLURS)).clamp_max(len(REFERENCE_BLURS) - 1).long()
+    colours = u[:, :6].to(device=device, dtype=torch.float32)
+    base, second = colours[:, 0:3] / 2, colours[:, 3:6]
+
+    out = second[:, None, None, :].expand(n, height, width, 3).clone()  # solid: one colour
+
+    # Found on the drawing device (the CPU in the optimizer): no wait on a GPU here.
+    boards = (kind_drawn == BACKGROUND_KINDS.index("checkerboard")).nonzero().squeeze(1)
+    if len(boards):
+        side = _REFERENCE_CELLS[1]
+        k_cells, k_blur = cells[boards].to(device), blur[boards].to(device)
+        taps = _reference_blur_taps(k_blur)
+        # The board: the second colour where row + column is even, the base colour elsewhere,
+        # zero past its own size (the resize's padding). Upsampling and blur are linear and
+        # separable, so both fold into one [size, cells] matrix per axis.
+        views = boards.to(device)
+        index = torch.arange(side, device=device)
+        even = (index[:, None] + index[None, :]) % 2 == 0  # [side, side]
+        inside = index[None, :] < k_cells[:, None]  # [k, side]
+        inside = inside[:, :, None] & inside[:, None, :]  # [k, side, side]
+        board = torch.where(even, second[views, :, None, None], base[views, :, None, None])
+        board = board * inside[:, None]  # [k,3,side,side]
+        rows = _cubic_upsampling(k_cells, height, side)[:, None]  # [k,1,H,side]
+        cols = _cubic_upsampling(k_cells, width, side)[:, None]  # [k,1,W,side]
+        rows = _blur_axis(rows, taps, dim=2)[:, 0]
+        cols = _blur_axis(cols, taps, dim=2)[:, 0]
+        images = torch.einsum("khi,kcij,kwj->khwc", rows, board, cols)
+        out = out.index_copy(0, views, images)
+
+    noise_views = (kind_drawn == BACKGROUND_KINDS.index("noise")).nonzero().squeeze(1)
+    if len(noise_views):
+        source = noise_generator if noise_generator is not None else generator
+        k = len(noise_views)
+        noise = torch.rand(k, 3, height, width, generator=source, device=source.device)
+        taps = _reference_blur_taps(blur[noise_views].to(device))
+        noise = _blur_axis(_blur_axis(noise.to(device), taps, dim=3), taps, dim=2)
+        out = out.index_copy(0, noise_views.to(device), noise.permute(0, 2, 3, 1))
+    return out
+
+
 def random_backgrounds(
     n: int,
     height: int,
@@ -66,6 +185,7 @@ def random_backgrounds(
     generator: torch.Generator,
     kinds: Sequence[str] = BACKGROUND_KINDS,
     *,
+    style: str = "contrast",
     noise_generator: torch.Generator | None = None,
     noise_sigma: tuple[float, float] = (0.002, 0.03),
     noise_contrast: float = 0.25,
@@ -75,7 +195,22 @@ def random_backgrounds(
 ) -> torch.Tensor:
     """One random background per view (DESIGN.md; after Dream Fields): [B,H,W,3] in [0, 1].
 
-    Each view draws its kind uniformly from ``kinds``:
+    Each view draws its kind uniformly from ``kinds``. With ``style="reference"``, as the
+    reference implementation (CLIP-Mesh ``utils/camera.py`` ``get_random_bg``) makes them,
+    in pixels at any image size, each blur one of ``REFERENCE_BLURS``:
+
+    - ``"noise"``: uniform noise in [0, 1] per channel and pixel, blurred: nearly flat grey
+      (std 0.03 to 0.07 around 0.5 for the four blurs).
+    - ``"checkerboard"``: a board of 5 to 10 cells a side, the cells where row + column is
+      even of a uniform random colour, the others of one darkened to [0, 0.5], resized to
+      the image by resize_right's default (Keys cubic, zero padding: a smooth lattice with
+      borders darkening over half a cell), then blurred. The cubic's lobes may overshoot
+      [0, 1] by a few thousandths, as the reference's do.
+    - ``"solid"``: one uniform random colour.
+
+    The per-view draws are 8 numbers a view (and the kind); the noise is ``n_noise x 3 x H x
+    W`` uniforms. With ``style="contrast"`` (the default; what the shipped offline models
+    were trained on):
 
     - ``"noise"``: white Gaussian noise per channel, blurred by a Gaussian whose std is
       log-uniform in ``noise_sigma`` (fractions of the shorter image side: 1 to 15 px at
@@ -94,6 +229,8 @@ def random_backgrounds(
             generator on ``device`` keeps the [k,3,H,W] draw off the host when the images are
             made on a GPU.
         kinds: a non-empty subset of ``BACKGROUND_KINDS``, each equally likely.
+        style: one of ``BACKGROUND_STYLES`` (above). ``noise_sigma``, ``noise_contrast`` and
+            ``checker_cells`` are the ``"contrast"`` style's.
         device: where the images are computed and returned; by default the generator's.
 
     Returns:
@@ -103,8 +240,13 @@ def random_backgrounds(
     unknown = set(kinds) - set(BACKGROUND_KINDS)
     if not kinds or unknown:
         raise ValueError(f"kinds must be a non-empty subset of {BACKGROUND_KINDS}, got {kinds}")
+    if style not in BACKGROUND_STYLES:
+        raise ValueError(f"style must be one of {BACKGROUND_STYLES}, got {style!r}")
     gen_device = generator.device
     device = torch.device(device) if device is not None else gen_device
+    if style == "reference":
+        out = _reference_backgrounds(n, height, width, generator, kinds, noise_generator, device)
+        return out.to(dtype=dtype)
     choice = torch.randint(len(kinds), (n,), generator=generator, device=gen_device)
     kind_drawn = torch.tensor([BACKGROUND_KINDS.index(k) for k in kinds], device=gen_device)[choice]
     # Per view: colour A (3), colour B (3), cell count, phase x, phase y, noise sigma.

@@ -12,6 +12,14 @@ the camera on the -Y side, the scene's front, looking towards +Y; azimuth grows
 counter-clockwise seen from above, so 90 deg is the +X side); elevation 90 deg * Beta(1, 5);
 vertical field of view uniform in 30-90 deg; distance uniform in 5-12 radii. All randomness
 comes from a caller's ``torch.Generator``, so runs are reproducible.
+
+Two lenses turn a sampled field of view into a projection (``LENSES``). ``"exact"``: the
+OpenGL matrix of that field of view. ``"reference"``: the public reference implementation's
+(CLIP-Mesh, ``utils/camera.py`` ``persp_proj``), which stores the focal length
+``1 / tan(fov / 2)`` in an integer array and so renders with its integer part: 1, 2 or 3 for
+30-90 deg (about 61 / 27 / 11 % of views, mean 1.5 against the exact lens's 1.92), so objects
+fill less of the image than the sampled field of view says. Those are the images the paper's
+results were made from.
 """
 
 from __future__ import annotations
@@ -23,6 +31,7 @@ from dataclasses import dataclass
 import torch
 
 __all__ = [
+    "LENSES",
     "Cameras",
     "apply_image_offsets",
     "held_out_camera",
@@ -31,6 +40,7 @@ __all__ = [
     "look_at",
     "orbit_eye",
     "perspective",
+    "reference_lens_fov",
     "reposition_shifts",
     "sample_cameras",
     "shift_cameras",
@@ -44,6 +54,10 @@ __all__ = [
 _PARALLEL_EPS = 1e-6
 
 TensorLike = torch.Tensor | Sequence[float] | float
+
+#: How a sampled field of view becomes a projection (module docstring): the exact lens, or the
+#: reference implementation's integer focal length.
+LENSES = ("exact", "reference")
 
 
 def _as_tensor(x: TensorLike, like: torch.Tensor | None = None, **kwargs) -> torch.Tensor:
@@ -142,6 +156,24 @@ def perspective(
     proj[:, 2, 3] = 2 * far * near / (near - far)
     proj[:, 3, 2] = -1.0
     return proj
+
+
+def reference_lens_fov(fov_deg: torch.Tensor) -> torch.Tensor:
+    """The field of view the reference implementation renders for a sampled one, degrees.
+
+    Its projection keeps the integer part of the focal length ``1 / tan(fov / 2)``; the
+    returned ``2 atan(1 / f)`` is the field of view of that focal length (36.87 deg for f = 3,
+    53.13 for 2, 90 for 1). Wider than 90 deg the reference's focal length would be 0, a
+    degenerate image: here it stays at 1 (90 deg).
+
+    Args:
+        fov_deg: [B] sampled vertical fields of view, degrees, floating point.
+
+    Returns:
+        [B], same dtype and device.
+    """
+    focal = torch.floor(1.0 / torch.tan(torch.deg2rad(fov_deg) / 2)).clamp_min(1.0)
+    return torch.rad2deg(2 * torch.atan(1.0 / focal))
 
 
 def transform(points: torch.Tensor, matrices: torch.Tensor) -> torch.Tensor:
@@ -256,6 +288,7 @@ def sample_cameras(
     distance: tuple[float, float] = (5.0, 12.0),
     near: float = 0.1,
     far: float = 100.0,
+    lens: str = "exact",
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> Cameras:
@@ -281,11 +314,17 @@ def sample_cameras(
         distance: camera distance from ``centre``, uniform, in radii.
         near, far: clip planes, in radii (0.1 and 100 radii: the scene, within one radius of
             the centre, lies between 4 and 13 radii from every camera).
+        lens: one of ``LENSES``: ``"exact"`` renders the sampled field of view;
+            ``"reference"`` the reference implementation's integer focal length for it
+            (:func:`reference_lens_fov`), the same draws either way.
         dtype, device: of the returned tensors.
 
     Returns:
-        Cameras with ``target`` = ``centre`` for every view, up = world +Z.
+        Cameras with ``target`` = ``centre`` for every view, up = world +Z; ``fov_deg`` the
+        field of view each renders (with the reference lens, not the sampled one).
     """
+    if lens not in LENSES:
+        raise ValueError(f"lens must be one of {LENSES}, got {lens!r}")
     gen_device = generator.device
     u = torch.rand(n, 4, generator=generator, dtype=torch.float64, device=gen_device)
     centre_t = torch.as_tensor(centre, dtype=torch.float64, device=gen_device).reshape(3)
@@ -293,6 +332,8 @@ def sample_cameras(
     beta = 1.0 - (1.0 - u[:, 1]) ** (1.0 / elevation_beta)
     elevation_deg = elevation_max_deg * beta
     fov_deg = fov[0] + (fov[1] - fov[0]) * u[:, 2]
+    if lens == "reference":
+        fov_deg = reference_lens_fov(fov_deg)
     dist = radius * (distance[0] + (distance[1] - distance[0]) * u[:, 3])
     eye = orbit_eye(centre_t, dist, azimuth_deg, elevation_deg)
     return _cameras(centre_t, eye, fov_deg, near * radius, far * radius, dtype, device)
