@@ -2,9 +2,10 @@
 
 This package imports nothing heavy: the Blender side may use its numpy-only modules without
 pulling in torch. Subpackages: ``geometry`` (mesh validation, Loop subdivision, the limit
-surface), ``render`` (the differentiable renderer), ``guidance`` (CLIP), ``optim`` (the
-optimizer: ``clipmesh.generate(scene, config)``), ``io`` (file formats), ``bench``
-(benchmarks that print JSON).
+surface), ``render`` (the differentiable renderer), ``guidance`` (CLIP and the diffusion
+prior), ``weights`` (fetching and caching their weights by name), ``optim`` (the optimizer:
+``clipmesh.generate(scene, config)``), ``io`` (file formats), ``bench`` (benchmarks that
+print JSON).
 """
 
 __version__ = "0.1.0"

@@ -50,6 +50,10 @@ def _apply_preset(settings, _context) -> None:
     # The panel holds one model: the preset's first (the offline preset's is a shipped one).
     model, tag = values["clip_models"][0]
     settings.clip_model, settings.clip_tag = model, tag or ""
+    # The prior as the preset has it (the paper preset's: the published one, by name); a file
+    # the user chose stays chosen.
+    settings.use_prior = values["prior_checkpoint"] is not None
+    settings.prior_weight = values["prior_weight"]
 
 
 DEVICE_ITEMS = [
@@ -215,11 +219,14 @@ class CLIPMESH_PG_settings(_Guidance, bpy.types.PropertyGroup):
     )
     use_prior: BoolProperty(
         name="Diffusion Prior",
-        description="Add the diffusion prior's loss (needs a prior checkpoint)",
+        description="Add the diffusion prior's loss (the Paper preset has it on)",
         default=False,
     )
     prior_checkpoint: StringProperty(
-        name="Prior Weights", description="The prior's checkpoint file", subtype="FILE_PATH"
+        name="Prior Weights",
+        description="The prior's checkpoint file; empty: the paper's published prior, fetched "
+        "into the model cache like CLIP's weights (not in Offline mode)",
+        subtype="FILE_PATH",
     )
     prior_weight: FloatProperty(name="Prior Weight", default=0.33, min=0.0, soft_max=2.0)
     seed: IntProperty(name="Seed", default=0, min=0)

@@ -15,6 +15,7 @@ from collections.abc import Iterable
 import bpy
 import numpy as np
 
+from ..clipmesh.optim.config import PRESETS
 from ..clipmesh.scene import Scene, SceneObject, plain_color
 from ..clipmesh.targets import Target
 from ..clipmesh.worker.messages import StartRequest, Streaming
@@ -47,11 +48,22 @@ def config_overrides(settings) -> tuple[str, dict]:
         "seed": settings.seed,
         "device": settings.device,
         "prior_weight": settings.prior_weight if settings.use_prior else 0.0,
-        "prior_checkpoint": (
-            bpy.path.abspath(settings.prior_checkpoint) if settings.use_prior else None
-        ),
+        "prior_checkpoint": _prior_checkpoint(settings),
     }
     return settings.preset, overrides
+
+
+# The prior an empty Prior Weights field means: the paper preset's, the published one by name.
+DEFAULT_PRIOR = PRESETS["paper"]["prior_checkpoint"]
+
+
+def _prior_checkpoint(settings) -> str | None:
+    """The run's ``prior_checkpoint``: None without the prior, the file the user chose, or
+    the published prior's name when the field is empty."""
+    if not settings.use_prior:
+        return None
+    path = settings.prior_checkpoint.strip()
+    return bpy.path.abspath(path) if path else DEFAULT_PRIOR
 
 
 def _trainable(props) -> frozenset[str]:

@@ -86,7 +86,16 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     _engine_module("cli.ranges").add_range_options(parser)
     parser.add_argument("--clip", help="CLIP model as NAME[:TAG], e.g. ViT-B-32:openai")
     parser.add_argument("--device", choices=("auto", "cuda", "mps", "cpu"))
-    parser.add_argument("--prior", type=Path, help="a diffusion prior checkpoint")
+    prior = parser.add_mutually_exclusive_group()
+    prior.add_argument(
+        "--prior",
+        metavar="NAME|FILE",
+        help="the diffusion prior: 'paper' (the published prior, fetched into the model cache; "
+        "the paper preset's default) or a checkpoint file",
+    )
+    prior.add_argument(
+        "--no-prior", action="store_true", help="without the diffusion prior (whatever the preset)"
+    )
     parser.add_argument("--python", help="the worker's Python (default: the preferences')")
     parser.add_argument("--offline", action="store_true", help="never download weights")
     parser.add_argument("--cache-dir", help="where model weights are cached")
@@ -168,7 +177,11 @@ def configure(settings, args: argparse.Namespace, config) -> None:
         settings.alpha = args.alpha.upper()
     if args.prior:
         settings.use_prior = True
-        settings.prior_checkpoint = str(args.prior.resolve())
+        # An empty field is the published prior (what the panel sends as its name).
+        published = args.prior == config.PRESETS["paper"]["prior_checkpoint"]
+        settings.prior_checkpoint = "" if published else str(Path(args.prior).resolve())
+    if args.no_prior:
+        settings.use_prior = False
 
 
 def load_image(path: str, flag: str):

@@ -59,6 +59,10 @@ def test_the_dry_run_reports_the_figures_the_device_run_will(dry_run):
     assert {r["primitive"] for r in result["versus_nvdiffrast"]["primitives"]} >= {
         "rasterize", "interpolate", "antialias"
     }  # fmt: skip
+    assert result["iteration"]["paper"]["prior"] == "random"  # the paper run, prior term on
+    assert result["iteration"]["draft"]["prior"] is None
+    bf16 = result["clip_precision"]["precisions"]["bfloat16"]
+    assert 0.9 < bf16["gradient_cos_min"] <= 1.0 and 0.99 < bf16["embedding_cos_min"] <= 1.0
     assert result["subdivision"]["device"] == "cpu" and result["prior"]["full_s"] > 0
     # The CPU has deterministic kernels for everything an iteration uses.
     assert result["nondeterministic_ops"]["ops"] == {}

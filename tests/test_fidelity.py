@@ -207,22 +207,8 @@ def test_cameras_frame_the_optimized_object_not_a_large_frozen_floor(guidance, m
     assert coverage["floor"] == pytest.approx(coverage["alone"], rel=0.2), coverage
 
 
-#: The reference's repositioning, simulated over its camera distribution (its projection
-#: truncates the focal length to an integer): the object centre's offset from the image
-#: centre, max(|x|, |y|) in NDC.
-REFERENCE_OFFSET_MEAN, REFERENCE_OFFSET_P90 = 0.22, 0.43
-
-
-def test_repositioning_moves_the_object_as_far_as_the_references():
-    generator = torch.Generator().manual_seed(0)
-    cameras, _ = training_cameras(Config(), 20000, generator, np.zeros(3), 1.0)
-    clip = cameras.to(dtype=torch.float64).clip_matrix[:, :, 3]  # the centre, homogeneous
-    offset = (clip[:, :2] / clip[:, 3:]).abs().max(dim=1).values
-    assert float(offset.mean()) == pytest.approx(REFERENCE_OFFSET_MEAN, rel=0.1)
-    assert float(offset.quantile(0.9)) == pytest.approx(REFERENCE_OFFSET_P90, rel=0.1)
-    fixed, _ = training_cameras(Config(reposition=False), 100, generator, np.zeros(3), 1.0)
-    centred = fixed.clip_matrix[:, :2, 3] / fixed.clip_matrix[:, 3:, 3]
-    assert centred.abs().max() < 1e-5  # the ablation switch keeps it centred
+# Where the repositioning puts the object in the image, against a simulation of the reference:
+# tests/test_reference_views.py.
 
 
 def test_repositioning_moves_along_world_x_and_up_whatever_the_camera():

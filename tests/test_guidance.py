@@ -31,7 +31,8 @@ from tiny_clip import (
 )
 
 from clipmesh import liveness
-from clipmesh.guidance import ClipGuidance, ModelSpec, OfflineError, clip, resolve_weights
+from clipmesh.guidance import ClipGuidance, ModelSpec, OfflineError, resolve_weights
+from clipmesh.weights import clip_models, hub
 
 # The pinned open_clip's pretrained config for ViT-B-32 / openai, written out by hand so a
 # change in what open_clip downloads shows up here.
@@ -74,13 +75,13 @@ def hub_calls(monkeypatch: pytest.MonkeyPatch) -> dict[str, int]:
     """How often the guidance asked the Hub for a file's metadata and for a download."""
     calls = {"get_hf_file_metadata": 0, "hf_hub_download": 0}
     for name in calls:
-        real = getattr(clip, name)
+        real = getattr(hub, name)
 
         def counting(*args, _name=name, _real=real, **kwargs):
             calls[_name] += 1
             return _real(*args, **kwargs)
 
-        monkeypatch.setattr(clip, name, counting)
+        monkeypatch.setattr(hub, name, counting)
     return calls
 
 
@@ -280,6 +281,36 @@ def test_models_are_frozen_and_stay_in_eval(guidance: ClipGuidance) -> None:
         guidance.eval()
 
 
+def test_precision_is_float32_on_the_cpu_by_default_and_bfloat16_when_asked(
+    guidance: ClipGuidance,
+) -> None:
+    """ "auto" on the CPU is float32 to the bit; bfloat16 autocast changes the numbers (so it
+    ran) but keeps the embeddings' and the gradients' directions; a precision not offered is
+    refused."""
+    images = smooth_images(2, 64)
+
+    def embedding_and_gradient():
+        pixels = images.clone().requires_grad_(True)
+        loss = guidance.loss(pixels, "a cat")
+        return guidance.encode_images(pixels)[0].detach(), torch.autograd.grad(loss, pixels)[0]
+
+    assert guidance.precision == "auto"
+    auto = embedding_and_gradient()
+    guidance.precision = "float32"
+    try:
+        exact = embedding_and_gradient()
+        guidance.precision = "bfloat16"
+        reduced = embedding_and_gradient()
+    finally:
+        guidance.precision = "auto"
+    assert torch.equal(auto[0], exact[0]) and torch.equal(auto[1], exact[1])
+    assert not torch.equal(reduced[0], exact[0]) and reduced[0].dtype == torch.float32
+    assert F.cosine_similarity(reduced[0], exact[0]).min() > 0.99
+    assert F.cosine_similarity(reduced[1].flatten(1), exact[1].flatten(1)).min() > 0.9
+    with pytest.raises(ValueError, match="precision must be one of"):
+        ClipGuidance(models=[], precision="float64")
+
+
 @pytest.mark.parametrize("device", device_params(include_cpu=False))
 def test_accelerator_matches_cpu(device: str) -> None:
     # bf16 autocast on CUDA (float32 on MPS): embeddings close to the CPU float32 ones.
@@ -405,10 +436,10 @@ def test_a_download_moves_the_progress_mark_with_every_chunk(
         marks.append(liveness.current())
 
     monkeypatch.setattr(liveness, "mark", recording_mark)
-    monkeypatch.setattr(clip, "get_hf_file_metadata", lambda *a, **k: None)
-    monkeypatch.setattr(clip, "hf_hub_download", download)
+    monkeypatch.setattr(hub, "get_hf_file_metadata", lambda *a, **k: None)
+    monkeypatch.setattr(hub, "hf_hub_download", download)
     try:
-        path = clip._download_hub_file("org/repo", [OPENAI_B32_FILE], tmp_path)
+        path = hub.download_hub_file("org/repo", [OPENAI_B32_FILE], tmp_path)
     finally:
         server.shutdown()
         server.server_close()
@@ -493,7 +524,7 @@ def test_the_load_log_says_where_the_weights_came_from(
     ]
     for spec, source in specs:
         caplog.clear()
-        with caplog.at_level(logging.INFO, logger=clip.__name__):
-            clip.load_model(spec, offline=True)
-        (line,) = [r.getMessage() for r in caplog.records if r.name == clip.__name__]
+        with caplog.at_level(logging.INFO, logger=clip_models.__name__):
+            clip_models.load_model(spec, offline=True)
+        (line,) = [r.getMessage() for r in caplog.records if r.name == clip_models.__name__]
         assert line.startswith(f"Loaded CLIP {spec.name} ({source}) on cpu: input ")

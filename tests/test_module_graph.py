@@ -1,7 +1,9 @@
 """The import graph of the shipped tree, read with ``ast`` (tests/module_graph.py, no bpy):
 no module imports a module that is not there, no cycle runs through the project's modules, and
-the engine (``clipmesh/``) never imports the Blender side, the extension's root or Blender, and
-the add-on (``clipmesh_addon/``) never imports the operators.
+the engine (``clipmesh/``) never imports the Blender side, the extension's root or Blender,
+the add-on (``clipmesh_addon/``) never imports the operators, nothing the Blender side imports
+imports torch or the engine's other heavy dependencies, and the weights (``clipmesh/weights/``)
+sit below the guidance.
 
 How the graph counts a package's ``__init__`` (an ``__init__`` importing its own submodules is
 no cycle; a submodule taking a name its package's ``__init__`` defines is an edge to it) is
@@ -26,6 +28,15 @@ BLENDER_MODULES = {
 }  # fmt: skip
 # The Blender side of the extension: its root package and the folders that import bpy.
 BLENDER_SIDE = ("__init__.py", "clipmesh_addon/", "operators/")
+# The engine's heavy dependencies (docs/ARCHITECTURE.md, "Layers"): Blender's Python has none
+# of them, so nothing the Blender side imports may import one.
+TORCH_SIDE = {"torch", "torchvision", "open_clip", "huggingface_hub", "safetensors", "scipy",
+              "xatlas", "PIL"}  # fmt: skip
+# What clipmesh/weights (fetching weights, below the guidance) may import of the project: the
+# process's progress mark, the lazy names, and the shipped CLIP models' names and folders
+# (numpy only), which are names of weights.
+WEIGHTS_MAY_IMPORT = ("clipmesh/weights/", "clipmesh/liveness.py", "clipmesh/lazy.py",
+                      "clipmesh/guidance/shipped.py")  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +84,55 @@ def test_the_add_on_never_imports_the_operators(shipped):
     assert add_on
     offending = [str(found) for found in add_on if (found.file or "").startswith("operators/")]
     assert not offending, offending
+
+
+def _reached(tree: SourceTree, sources: tuple[str, ...]) -> set[str]:
+    """The tree's files that ``sources`` (paths or folder prefixes) import through any chain,
+    themselves included."""
+    graph = tree.graph()
+    stack = [path for path in graph if path.startswith(sources)]
+    seen = set(stack)
+    while stack:
+        for target in graph.get(stack.pop(), ()):
+            if target not in seen:
+                seen.add(target)
+                stack.append(target)
+    return seen
+
+
+def test_nothing_the_blender_side_imports_imports_torch_or_its_kin(shipped):
+    reached = _reached(shipped, BLENDER_SIDE)
+    assert "clipmesh/optim/config.py" in reached  # the presets, read by the panel
+    offending = [
+        f"{found} ({found.file or found.target})"
+        for path in sorted(reached)
+        for found in shipped.imports(path)
+        if found.target.split(".")[0] in TORCH_SIDE
+    ]
+    assert not offending, offending
+
+
+def test_the_weights_sit_below_the_guidance(shipped):
+    weights = [found for found in shipped.imports() if found.source.startswith("clipmesh/weights/")]
+    assert {found.source for found in weights} >= {
+        "clipmesh/weights/hub.py",
+        "clipmesh/weights/clip_models.py",
+        "clipmesh/weights/prior.py",
+    }
+    offending = [
+        str(found)
+        for found in weights
+        if found.file is not None and not found.file.startswith(WEIGHTS_MAY_IMPORT)
+    ]
+    assert not offending, offending
+    # Its names (the config's and the Blender side's) load neither torch nor the Hub's client.
+    light = [
+        str(found)
+        for found in weights
+        if found.source in ("clipmesh/weights/__init__.py", "clipmesh/weights/names.py")
+        and found.target.split(".")[0] in TORCH_SIDE
+    ]
+    assert not light, light
 
 
 # The graph helper itself, on small packages written to tmp_path.

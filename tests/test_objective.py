@@ -199,8 +199,10 @@ def test_an_objects_images_and_negatives_reach_only_its_own_framed_views(guidanc
     )  # fmt: skip
     blue = coloured("Blue", (0.05, 0.05, 0.9), 10.0, prompt="a blue ball")
     spy = CountingGuidance(guidance)
+    # The exact lens: the objects as large as the sampled field of view makes them, so that
+    # each shows in its views at 48 px.
     config = small_config(
-        iterations=3, backgrounds=False, render_res=48, lr=0.0, distance=(3.0, 4.0)
+        iterations=3, backgrounds=False, render_res=48, lr=0.0, distance=(3.0, 4.0), lens="exact"
     )
     generate(Scene([red, blue], "two balls"), config, guidance=spy)
     assert spy.references == 2  # the two images, embedded once for the whole run

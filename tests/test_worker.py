@@ -545,7 +545,7 @@ def test_a_failure_with_a_result_sends_the_last_good_state_then_error(
 ):
     _, result = reference
 
-    def failing(scene, config, on_progress=None, guidance=None):
+    def failing(scene, config, on_progress=None, guidance=None, prior=None):
         raise failure(message, result)
 
     monkeypatch.setattr("clipmesh.optim.loop.generate", failing)
@@ -607,7 +607,7 @@ def test_an_unknown_clip_model_is_an_input_error():
 
 
 def test_other_failures_are_internal_errors_with_the_traceback(tiny_model, monkeypatch):
-    def broken(scene, config, on_progress=None, guidance=None):
+    def broken(scene, config, on_progress=None, guidance=None, prior=None):
         raise RuntimeError("a bug in the engine")
 
     monkeypatch.setattr("clipmesh.optim.loop.generate", broken)

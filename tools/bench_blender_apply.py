@@ -46,7 +46,8 @@ import extension_loader  # noqa: E402
 
 # Any name but the engine's "clipmesh" (Blender itself uses "bl_ext.<repo>.clipmesh").
 PACKAGE = "clipmesh_apply_benchmark"
-# The per-update budget of the viewport preview (DESIGN: updates applied from a timer).
+# The per-update budget of the viewport preview (docs/METHOD.md, "Worker protocol": updates
+# applied from a timer).
 BUDGET_MS = 15.0
 
 

@@ -35,6 +35,14 @@ def main(argv: list[str] | None = None) -> int:
     iteration.add_argument("--clip", default="ViT-B-32", help="open_clip model (random weights)")
     iteration.add_argument("--device", default="auto")
     iteration.add_argument(
+        "--prior",
+        metavar="random|NAME|FILE",
+        help="with the diffusion prior term: 'random' (random weights of the published "
+        "prior's shape: timing only), a published prior's name or a checkpoint file "
+        "(default: no prior, whatever the preset)",
+    )
+    iteration.add_argument("--prior-steps", type=int, help="the prior's DDIM sampling steps")
+    iteration.add_argument(
         "--nondeterministic",
         action="store_true",
         help="without torch's deterministic algorithms (Config.deterministic=False)",
@@ -50,6 +58,16 @@ def main(argv: list[str] | None = None) -> int:
     prior.add_argument("--json", action="store_true", help="print one JSON object")
     prior.add_argument("--ddim-steps", type=int, default=50)
     prior.add_argument("--device", default="cpu")
+    precision = sub.add_parser(
+        "precision", help="CLIP's bfloat16 and float16 against float32 on the same renders"
+    )
+    precision.add_argument("--json", action="store_true", help="print one JSON object")
+    precision.add_argument(
+        "--clip", default="ViT-B-32", metavar="MODEL[:TAG]", help="open_clip model (no tag: random)"
+    )
+    precision.add_argument("--views", type=int, default=4)
+    precision.add_argument("--res", type=int, default=224, help="render size before the resize")
+    precision.add_argument("--device", default="cpu")
     quality = sub.add_parser(
         "quality", help="end-to-end generation judged on 12 shape-and-colour prompts (slow)"
     )
@@ -86,6 +104,15 @@ def main(argv: list[str] | None = None) -> int:
             )
         return 0
 
+    if args.name == "precision":
+        from . import precision as bench_precision
+
+        model, _, tag = args.clip.partition(":")
+        result = bench_precision.run(model, tag or None, args.views, args.res, device=args.device)
+        json.dump(result, sys.stdout)
+        sys.stdout.write("\n")
+        return 0
+
     if args.name == "prior":
         from . import prior as bench_prior
 
@@ -108,6 +135,8 @@ def main(argv: list[str] | None = None) -> int:
             args.clip,
             args.device,
             deterministic=not args.nondeterministic,
+            overrides={"prior_steps": args.prior_steps} if args.prior_steps else None,
+            prior=args.prior,
         )
         json.dump(result, sys.stdout)
         sys.stdout.write("\n")

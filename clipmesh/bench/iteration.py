@@ -3,16 +3,21 @@
 Everything beyond the CLIP image encoder's forward and backward (rendering, augmentation
 sampling, the Laplacian, Adam, clamping) is overhead; ``overhead_ratio`` is iteration time over
 CLIP time, measured in the same run. The CLIP model has random weights: only time matters.
+So has the diffusion prior with ``prior="random"``: one of the published prior's shape (or
+``prior_network``'s) for the CLIP model's embeddings, so that a run with the prior term is
+timed with no weights to fetch.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import statistics
+import tempfile
 
 import torch
 
-from ..guidance import ClipGuidance, ModelSpec
+from ..guidance import ClipGuidance, DiffusionPrior, ModelSpec, PriorConfig, PriorTargets
 from ..optim.config import preset
 from ..optim.loop import generate, pick_device
 from ..scene import Scene, template_sphere
@@ -27,14 +32,21 @@ def run(
     repeats: int = 3,
     deterministic: bool = True,
     overrides: dict | None = None,
+    prior: str | None = None,
+    prior_network: PriorConfig | None = None,
 ) -> dict:
     """Time ``iterations`` iterations of the preset (the first is warm-up); returns JSON.
 
     ``overrides``: Config fields set over the preset's (the device check's dry run shrinks the
-    batch and the resolutions with them).
+    batch and the resolutions with them). ``prior``: None times the run without the prior
+    term whatever the preset says (nothing to fetch); ``"random"`` with a random prior of
+    ``prior_network``'s shape (default the published prior's), its target sampled before the
+    timed iterations; a published prior's name or a checkpoint file as
+    ``Config.prior_checkpoint``.
     """
     dev = pick_device(device)
     guidance = ClipGuidance([ModelSpec(model, None)], device=dev)
+    checkpoint = None if prior in (None, "random") else prior
     config = preset(
         preset_name,
         iterations=iterations,
@@ -42,16 +54,21 @@ def run(
         checkpoint_every=0,
         device=str(dev),
         deterministic=deterministic,
-        **(overrides or {}),
+        **{**(overrides or {}), "prior_checkpoint": checkpoint},
     )
     stamps: list[float] = []
     reset_peak_memory(dev)
-    generate(
-        Scene([template_sphere()], "a red chair"),
-        config,
-        guidance=guidance,
-        on_progress=lambda progress: stamps.append(progress.elapsed_s),
-    )
+    with tempfile.TemporaryDirectory(prefix="clipmesh-bench-prior-") as cache:
+        targets = None
+        if prior == "random":
+            targets = _random_prior(guidance, config, prior_network, cache)
+        generate(
+            Scene([template_sphere()], "a red chair"),
+            config,
+            guidance=guidance,
+            prior=targets,
+            on_progress=lambda progress: stamps.append(progress.elapsed_s),
+        )
     # The first interval holds the warm-up; the rest are steady iterations.
     per_iteration = statistics.median(b - a for a, b in itertools.pairwise(stamps[1:]))
 
@@ -74,6 +91,7 @@ def run(
         "render_res": config.render_res,
         "texture_res": config.texture_res,
         "clip": model,
+        "prior": prior,
         "iteration_ms": round(1e3 * per_iteration, 1),
         "clip_ms": round(1e3 * clip_s, 1),
         "overhead_ratio": round(per_iteration / clip_s, 3),
@@ -82,3 +100,28 @@ def run(
     if peak is not None:
         result["peak_mem_mb"] = peak
     return result
+
+
+def _random_prior(
+    guidance: ClipGuidance, config, network: PriorConfig | None, cache_dir: str
+) -> PriorTargets:
+    """Prompt -> targets from a prior of random weights for the guidance's first model: the
+    shape of ``network`` (default the published prior's) at that model's embedding width,
+    sampled as ``config`` says (its steps, seed), cached in ``cache_dir``."""
+    width = guidance.encode_text("a red chair")[0].shape[-1]
+    shape = dataclasses.asdict(network or PriorConfig())
+    shape.pop("rotary_dim", None)  # derived from the width when left out
+    shape.pop("image_embed_scale", None)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        prior = DiffusionPrior(PriorConfig(**{**shape, "dim": width}))
+    return PriorTargets(
+        prior.to(guidance.device).eval(),
+        guidance.names[0],
+        guidance,
+        steps=config.prior_steps,
+        cond_scale=config.prior_cond_scale,
+        seed=config.seed,
+        cache_dir=cache_dir,
+        prior_id="random",
+    )

@@ -27,6 +27,7 @@ from ..io.images import image_target
 from ..optim.config import PRESETS, Config, parse_clip_spec, preset
 from ..scene import Scene, SceneObject, template_sphere
 from ..targets import Target, parse_weighted
+from ..weights.names import PUBLISHED_PRIORS
 from .ranges import RANGE_OPTIONS, add_range_options
 
 log = logging.getLogger("clipmesh")
@@ -127,11 +128,19 @@ def add_parser(subparsers) -> None:
         action="store_true",
         help="never download weights: only cached and local ones (sets HF_HUB_OFFLINE=1)",
     )
-    parser.add_argument(
+    prior = parser.add_mutually_exclusive_group()
+    prior.add_argument(
         "--prior",
-        metavar="FILE",
+        metavar="NAME|FILE",
         dest="prior_checkpoint",
-        help="a diffusion prior checkpoint (adds the paper's prior loss)",
+        help="the diffusion prior (adds the paper's prior loss): a published prior's name "
+        f"({', '.join(sorted(PUBLISHED_PRIORS))}: the reference's ViT-B/32 prior, fetched into "
+        "the Hugging Face cache; the paper preset's default) or a checkpoint file",
+    )
+    prior.add_argument(
+        "--no-prior",
+        action="store_true",
+        help="run without the diffusion prior (the paper preset has it on)",
     )
     parser.add_argument(
         "--prior-model", help="the CLIP model the prior was trained for (default ViT-B-32)"
@@ -157,8 +166,11 @@ def config_from_args(args: argparse.Namespace) -> Config:
         # Fronts that share these arguments need not offer every one (eval run: no framing).
         if getattr(args, name, None) is not None:
             overrides[name] = getattr(args, name)
-    if overrides.get("prior_checkpoint"):
-        overrides["prior_checkpoint"] = str(Path(overrides["prior_checkpoint"]).resolve())
+    prior = overrides.get("prior_checkpoint")
+    if prior and prior not in PUBLISHED_PRIORS:  # a file: found wherever the run goes on
+        overrides["prior_checkpoint"] = str(Path(prior).resolve())
+    if getattr(args, "no_prior", False):
+        overrides["prior_checkpoint"] = None
     if args.clip:
         models = []
         for spec in args.clip:
@@ -315,7 +327,8 @@ def run(args: argparse.Namespace) -> int:
         )
     except OfflineError as error:
         log.error(
-            "error: %s\nOn the command line, a local weights file is --clip NAME:/path/to/file.",
+            "error: %s\nOn the command line, a local weights file is --clip NAME:/path/to/file "
+            "(CLIP) or --prior /path/to/file (the diffusion prior).",
             error,
         )
         return 2

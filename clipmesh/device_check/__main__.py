@@ -52,6 +52,11 @@ def headline(name: str, result: dict) -> str:
         return f"level {level2['level']} apply+backward {level2['apply_backward_ms']} ms"
     if name == "prior":
         return f"full {result['full_s']} s, DDIM {result['ddim_s']} s"
+    if name == "clip_precision":
+        return ", ".join(
+            f"{dtype} gradient cos {r['gradient_cos_min']}" if "error" not in r else f"{dtype} -"
+            for dtype, r in result["precisions"].items()
+        )
     if name == "host_syncs":
         text = f"{result['sync_points']['per_call']} sync points per iteration"
         if "cuda_debug_mode" in result:

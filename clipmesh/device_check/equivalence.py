@@ -668,8 +668,8 @@ def check_prior(
     """A small random DiffusionPrior (d = 32, depth 2, 64 steps, cosine schedule), 3 texts x 2
     candidates: ``sample_ddim`` with eta 0 (5 steps), with eta 1 and guidance scale 2 (5
     steps), respaced ``sample`` (5 steps) and, unless small, the full 64-step ``sample``; each
-    [3,32]. Every draw comes from one CPU generator per sampler, so both runs get the same
-    numbers."""
+    [3,32], each step's conditioning dropped at the sampler's default rate. Every draw (the
+    drops too) comes from one CPU generator per sampler, so both runs get the same numbers."""
     cfg = PriorConfig(dim=32, depth=2, dim_head=16, heads=2, timesteps=64)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -698,7 +698,13 @@ def check_prior(
         ):
             generator = torch.Generator().manual_seed(seed + 10 + k)
             outs.append(
-                method(prior, text.to(device=where, dtype=dtype), generator=generator, **kwargs)
+                method(
+                    prior,
+                    text.to(device=where, dtype=dtype),
+                    generator=generator,
+                    num_samples_per_batch=2,
+                    **kwargs,
+                )
             )
         rows.add(name, REL, _relative_max(outs[0], outs[1]), constant)
     return rows

@@ -47,6 +47,7 @@ class Plan:
         iterations: optimizer iterations timed per iteration case (the first is warm-up).
         clip: the open_clip model the iteration and raster benchmarks time (random weights).
         subdivision: keyword arguments of ``bench.subdivision.run``.
+        clip_precision: keyword arguments of ``bench.precision.run`` (views, res).
         prior: keyword arguments of ``bench.prior.run``.
         prior_network: ``PriorConfig`` fields of the prior timed (None: the published
             ViT-B/32 prior's size; the dry run's is small).
@@ -62,6 +63,7 @@ class Plan:
     iterations: int = 8
     clip: str = "ViT-B-32"
     subdivision: dict = field(default_factory=dict)
+    clip_precision: dict = field(default_factory=dict)
     prior: dict = field(default_factory=dict)
     prior_network: dict | None = None
     versus: dict = field(default_factory=dict)
@@ -80,6 +82,7 @@ DEVICE_RUN = Plan(
     iteration={"paper": ("paper", {}), "draft": ("draft", {})},
     iterations=8,
     subdivision={"repeats": 30, "large_segments": 250},
+    clip_precision={"views": 4, "res": 224},
     prior={"ddim_steps": 50},
     versus={"views": 25, "res": 512, "map_res": 512, "level": 2, "repeats": 5},
 )
@@ -89,10 +92,11 @@ DRY_RUN = Plan(
     device="cpu",
     dry_run=True,
     raster={"draft": {"views": 2, "res": 64, "map_res": 64, "level": 0, "repeats": 1}},
-    iteration={"paper": ("paper", _TINY), "draft": ("draft", _TINY)},
+    iteration={"paper": ("paper", {**_TINY, "prior_steps": 2}), "draft": ("draft", _TINY)},
     iterations=3,
     clip="offline-shapes",
     subdivision={"repeats": 2, "large_segments": 30},
+    clip_precision={"views": 2, "res": 64},
     prior={"ddim_steps": 2},
     prior_network={"dim": 64, "depth": 2, "heads": 2, "timesteps": 50},
     versus={"views": 2, "res": 32, "map_res": 32, "level": 0, "repeats": 1},
@@ -206,11 +210,32 @@ def cuda_tests(plan: Plan) -> dict:
 def iteration(plan: Plan) -> dict:
     """``bench iteration`` per preset: ms per iteration, CLIP's share, peak GPU memory."""
     from ..bench import iteration as bench
+    from ..guidance.prior import PriorConfig
+    from ..optim.config import preset as preset_config
 
-    return {
-        name: bench.run(preset, plan.iterations, plan.clip, plan.device, overrides=overrides)
-        for name, (preset, overrides) in plan.iteration.items()
-    }
+    network = PriorConfig(**plan.prior_network) if plan.prior_network else None
+    results = {}
+    for name, (preset, overrides) in plan.iteration.items():
+        # A preset with the prior term (the paper's) is timed with it, on random weights.
+        with_prior = preset_config(preset).prior_checkpoint is not None
+        results[name] = bench.run(
+            preset,
+            plan.iterations,
+            plan.clip,
+            plan.device,
+            overrides=overrides,
+            prior="random" if with_prior else None,
+            prior_network=network,
+        )
+    return results
+
+
+def clip_precision(plan: Plan) -> dict:
+    """``bench precision``: CLIP's bfloat16 (the CUDA default) and float16 (the reference's
+    OpenAI weights) against float32 on the same renders, embeddings and gradients."""
+    from ..bench import precision as bench
+
+    return bench.run(plan.clip, device=plan.device, **plan.clip_precision)
 
 
 def raster(plan: Plan) -> dict:
@@ -320,6 +345,7 @@ STEPS: dict[str, Callable[[Plan], dict]] = {
     "equivalence": equivalence,
     "cuda_tests": cuda_tests,
     "iteration": iteration,
+    "clip_precision": clip_precision,
     "raster": raster,
     "subdivision": subdivision,
     "prior": prior,

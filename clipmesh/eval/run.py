@@ -171,7 +171,7 @@ def row_configs(
     for row in ABLATION_ROWS:
         if row.prior and not prior:
             log.warning(
-                "ablation row %r skipped: it needs a diffusion prior checkpoint (--prior CKPT)",
+                "ablation row %r skipped: it needs a diffusion prior (--prior NAME|FILE)",
                 row.name,
             )
             continue
@@ -371,9 +371,15 @@ def add_parser(subparsers) -> None:
     for name in INT_OPTIONS:
         parser.add_argument("--" + name.replace("_", "-"), type=int)
     parser.add_argument("--device", help="auto (default), cpu, cuda or mps")
-    parser.add_argument(
-        "--prior", metavar="CKPT", dest="prior_checkpoint", help="diffusion prior checkpoint"
+    prior = parser.add_mutually_exclusive_group()
+    prior.add_argument(
+        "--prior",
+        metavar="NAME|FILE",
+        dest="prior_checkpoint",
+        help="the diffusion prior: a published prior's name or a checkpoint file (default: the "
+        "preset's; the paper preset's is the published 'paper' prior)",
     )
+    prior.add_argument("--no-prior", action="store_true", help="run without the diffusion prior")
     parser.add_argument("--prior-model", help="the CLIP model the prior was trained for")
     parser.add_argument("--prior-steps", type=int, help="DDIM steps of the prior's sampling")
     for flag, switch in ABLATION_FLAGS.items():
@@ -408,11 +414,10 @@ def run(args: argparse.Namespace) -> int:
         captions = [ref.caption for ref in references]
     else:
         captions = read_captions(args.captions)
-    prior = args.prior_checkpoint
-    args.prior_checkpoint = None  # rows decide where the prior goes
     base = config_from_args(args)
-    if prior:
-        prior = str(Path(prior).resolve())
+    # The preset's prior (the paper preset's published one) unless --prior or --no-prior say
+    # otherwise; the rows decide where it goes.
+    prior = base.prior_checkpoint
     rows = row_configs(base, args.ablation, prior)
     if args.ablation and not prior:
         log.warning(

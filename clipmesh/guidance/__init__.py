@@ -3,8 +3,9 @@
 ``ClipGuidance`` is a frozen open_clip ensemble with ``encode_text`` (cached),
 ``encode_images`` (differentiable), ``encode_reference`` (reference images, once) and
 ``loss``; ``Objective`` (``objective``) weighs a view set's prompt and images and hinges its
-negatives; ``ModelSpec`` names a model (open_clip name and pretrained tag, or a local weights
-file); ``OfflineError`` is raised when weights are missing and cannot be fetched.
+negatives. ``ModelSpec`` (a model: open_clip name and pretrained tag, or a local weights
+file), ``load_model``, ``resolve_weights`` and ``OfflineError`` (weights missing that cannot be
+fetched) are ``clipmesh.weights``' (fetching weights is not guidance), offered here as well.
 ``DiffusionPrior`` (``prior``) samples CLIP image embeddings from text embeddings, and
 ``PriorTargets`` (``prior_targets``) turns it into the optimizer's prior-loss targets.
 ``shipped`` names the project's own offline CLIP models and their vocabulary.

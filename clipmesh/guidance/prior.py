@@ -53,7 +53,7 @@ SAMPLING_COND_DROP_PROB = 0.2
 
 @dataclass
 class PriorConfig:
-    """Hyper-parameters. Defaults are the published ViT-B/32 prior's (see shared/DESIGN.md)."""
+    """Hyper-parameters. Defaults are the published ViT-B/32 prior's (docs/METHOD.md)."""
 
     dim: int = 512
     depth: int = 12

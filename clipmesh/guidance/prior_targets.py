@@ -17,10 +17,11 @@ from pathlib import Path
 import torch
 
 from ..optim.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from ..weights.names import canonical_model_name
 from .clip import ClipGuidance
 from .prior import SAMPLING_COND_DROP_PROB, DiffusionPrior
 
-__all__ = ["PriorTargets", "default_cache_dir"]
+__all__ = ["PriorTargets", "default_cache_dir", "prior_member"]
 
 log = logging.getLogger(__name__)
 
@@ -32,13 +33,31 @@ def default_cache_dir() -> Path:
     return Path(root) / "prior"
 
 
+def prior_member(clip_model: str, guidance: ClipGuidance) -> int:
+    """The index of the guidance's member that a prior for ``clip_model`` guides.
+
+    Names compare in open_clip's spelling (``canonical_model_name``: ViT-B/32 is ViT-B-32).
+    Raises ValueError naming both when the guidance lacks that model: cheap, so a run checks
+    it before it fetches or loads the prior.
+    """
+    clip_model = canonical_model_name(clip_model)
+    if clip_model not in guidance.names:
+        raise ValueError(
+            f"the diffusion prior was trained for the CLIP model {clip_model!r}, but the "
+            f"guidance uses {guidance.names}: a prior only guides the model whose "
+            "embeddings it learned; add that model, or use a prior made for yours"
+        )
+    return guidance.names.index(clip_model)
+
+
 class PriorTargets:
     """prompt -> per guidance model a target embedding ([D] or None), as ``generate`` takes.
 
     Args:
         prior: the diffusion prior.
-        clip_model: the open_clip model name the prior was trained for (the paper's: ViT-B-32);
-            the guidance must include that model, and only its member gets a target.
+        clip_model: the open_clip model name the prior was trained for (the paper's: ViT-B-32,
+            or ViT-B/32: one model); the guidance must include that model, and only its member
+            gets a target.
         guidance: the optimizer's CLIP guidance (for the text embeddings).
         samples: image embeddings sampled per prompt; their mean is the target.
         steps: None for full ancestral sampling (the paper's), else DDIM with that many steps.
@@ -62,13 +81,8 @@ class PriorTargets:
         cache_dir: str | os.PathLike | None = None,
         prior_id: str = "",
     ) -> None:
-        if clip_model not in guidance.names:
-            raise ValueError(
-                f"the diffusion prior was trained for the CLIP model {clip_model!r}, but the "
-                f"guidance uses {guidance.names}: a prior only guides the model whose "
-                "embeddings it learned; add that model, or use a prior made for yours"
-            )
-        self.member = guidance.names.index(clip_model)
+        clip_model = canonical_model_name(clip_model)
+        self.member = prior_member(clip_model, guidance)
         self.prior, self.guidance, self.clip_model = prior, guidance, clip_model
         self.samples, self.steps, self.cond_scale, self.seed = samples, steps, cond_scale, seed
         self.cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir()

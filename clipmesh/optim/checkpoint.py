@@ -14,7 +14,7 @@ prompt). ``torch.optim`` ``state_dict()`` results fit. This is a subset of what
 loading would refuse (any other class) raises ``TypeError`` when saving, not at resume time
 when the run is already gone.
 
-Every load uses ``weights_only=True`` (a project rule, DESIGN.md Conventions): a checkpoint is
+Every load uses ``weights_only=True`` (docs/METHOD.md, "Conventions"): a checkpoint is
 a file a user may be handed, and full unpickling would run arbitrary code from it.
 """
 

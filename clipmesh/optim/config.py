@@ -95,7 +95,7 @@ class Config:
     switches, and running (device, seed, reporting, checkpoints).
     """
 
-    # Schedule (shared/DESIGN.md): Adam, lr * 10^(-lr_decay * it), the Laplacian weight
+    # Schedule (docs/METHOD.md): Adam, lr * 10^(-lr_decay * it), the Laplacian weight
     # decaying from laplacian_start toward laplacian_min by 10^(-laplacian_decay * it).
     iterations: int = 5000
     lr: float = 0.01
@@ -139,8 +139,12 @@ class Config:
     # view is pushed from a negative until it is this much closer to the prompt and images.
     negative_margin: float = 0.1
     # The diffusion prior's loss, active when a prior is given (prior_checkpoint, or
-    # generate(prior=...)); its weight is the paper's. prior_model is the CLIP model the prior
-    # was trained for; prior_steps None samples fully (the paper's 1000 steps), else DDIM.
+    # generate(prior=...)); its weight is the paper's. prior_checkpoint is a published prior's
+    # name (clipmesh/weights/names.py: "paper", the reference's ViT-B/32 prior, fetched into
+    # the Hugging Face cache) or a checkpoint file; None here, so a Config of its own runs
+    # without a prior, while the paper preset sets "paper". prior_model is the CLIP model the
+    # prior was trained for (ViT-B/32 and ViT-B-32 are one); prior_steps None samples fully
+    # (the paper's 1000 steps), else DDIM.
     prior_weight: float = 0.33
     prior_checkpoint: str | None = None
     prior_model: str = "ViT-B-32"
@@ -191,11 +195,12 @@ class Config:
         return dataclasses.replace(self, **changes)
 
 
-#: ``paper``: the reference run exactly. ``standard``: a shorter run that keeps most of the
-#: quality. ``draft``: for a CPU, a first look in minutes. ``offline``: sized for the shipped
-#: offline models, for machines without real CLIP weights.
+#: ``paper``: the reference run exactly, its diffusion prior included (the published one,
+#: fetched by name). ``standard``: a shorter run that keeps most of the quality. ``draft``: for
+#: a CPU, a first look in minutes. ``offline``: sized for the shipped offline models, for
+#: machines without real CLIP weights.
 PRESETS: dict[str, dict] = {
-    "paper": {},
+    "paper": {"prior_checkpoint": "paper"},
     "standard": {
         "iterations": 2000,
         "batch": 16,
@@ -264,6 +269,8 @@ FIELD_RULES: dict[str, Number | Choice | Switch] = {
     "clip_weight": Number(float, 0.0, 1e3),
     "negative_margin": Number(float, 0.0, 2.0),
     "prior_weight": Number(float, 0.0, 1e3),
+    # A published prior's name or a path: any string (a path is only looked for when the run
+    # loads it, in the process that reads the file).
     "prior_checkpoint": Choice(optional=True),
     "prior_model": Choice(max_length=256),
     "prior_steps": Number(int, 1, 1000, optional=True),

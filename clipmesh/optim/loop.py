@@ -54,6 +54,7 @@ __all__ = [
     "Result",
     "generate",
     "load_guidance",
+    "load_prior",
     "pick_device",
     "training_cameras",
 ]
@@ -434,7 +435,7 @@ def _prior_targets(
     """Prompt -> the prior's target embeddings, for the scene's prompt and the objects' own;
     the prior of ``config.prior_checkpoint`` when none is given."""
     if prior is None:
-        prior = _load_prior(config, guidance, device)
+        prior = load_prior(config, guidance, device)
     prompts = {scene.prompt} | {o.prompt for o in scene.objects if o.prompt}
     return {p: list(prior(p)) for p in prompts if p.strip()}
 
@@ -499,14 +500,28 @@ def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.T
     def views(centre, radius, n):
         return _render_views(ctx, mesh, centre, radius, n, early)
 
-    images = views(ctx.centre, ctx.radius, config.batch)
     parts = {}
-    if config.clip_weight:
-        parts["clip"] = config.clip_weight * guidance.loss(images, objective=ctx.objectives[None])
-    if scene.prompt in prior_targets:
-        parts["prior"] = config.prior_weight * guidance.loss(
-            images, targets=prior_targets[scene.prompt]
-        )
+
+    def score(images: torch.Tensor, name: str | None, prompt: str | None) -> None:
+        """The CLIP term (``ctx.objectives[name]``) and the prior's (``prompt``'s targets) of
+        one batch of views [n,res,res,3], both scored on one encoding of it: half the
+        encoder's compute and activation memory of one encoding a term, and the two terms'
+        gradients meet in its one graph."""
+        clip, prior = bool(config.clip_weight), prompt in prior_targets
+        if not (clip or prior):
+            return
+        embeddings = guidance.encode_images(images)
+        suffix = "" if name is None else f":{name}"
+        if clip:
+            parts["clip" + suffix] = config.clip_weight * guidance.loss(
+                images, objective=ctx.objectives[name], image_embeddings=embeddings
+            )
+        if prior:
+            parts["prior" + suffix] = config.prior_weight * guidance.loss(
+                images, targets=prior_targets[prompt], image_embeddings=embeddings
+            )
+
+    score(views(ctx.centre, ctx.radius, config.batch), None, scene.prompt)
     for state in states:
         if not state.obj.has_own_targets:
             continue
@@ -517,15 +532,7 @@ def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.T
             own_centre = ((low + high) / 2).cpu().numpy()
             own_radius = float((points - (low + high) / 2).norm(dim=1).max())
         own = views(own_centre, own_radius, config.object_views or config.batch)
-        if config.clip_weight:
-            objective = ctx.objectives[state.obj.name]
-            parts[f"clip:{state.obj.name}"] = config.clip_weight * guidance.loss(
-                own, objective=objective
-            )
-        if prompt in prior_targets:
-            parts[f"prior:{state.obj.name}"] = config.prior_weight * guidance.loss(
-                own, targets=prior_targets[prompt]
-            )
+        score(own, state.obj.name, prompt)
     # Each moving mesh's term (in its unit-size frame), summed as the reference sums them.
     lap = [s.laplacian(s.control) for s in states if s.control.requires_grad]
     if lap:
@@ -600,13 +607,23 @@ def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> t
     ).image
 
 
-def _load_prior(config: Config, guidance, device: torch.device):
-    """The diffusion prior of ``config.prior_checkpoint`` as prompt -> targets."""
-    from ..guidance import DiffusionPrior, PriorTargets
+def load_prior(config: Config, guidance, device: torch.device | None = None):
+    """The diffusion prior of ``config.prior_checkpoint`` (a published prior's name, such as
+    the paper preset's ``paper``, or a file) as prompt -> targets (a ``PriorTargets``), on
+    ``device`` (None: the config's).
 
-    path = Path(config.prior_checkpoint)
-    if not path.is_file():
-        raise FileNotFoundError(f"no diffusion prior checkpoint at {path}")
+    Checked cheapest first, before anything is sampled or written: ``ValueError`` when the
+    guidance lacks ``config.prior_model``; ``OfflineError`` when a named prior is neither
+    cached nor fetchable; ``FileNotFoundError`` for a path with no file.
+    """
+    from ..guidance import DiffusionPrior, PriorTargets
+    from ..guidance.prior_targets import prior_member
+    from ..weights.prior import resolve_prior
+
+    device = pick_device(config.device) if device is None else device
+    prior_member(config.prior_model, guidance)
+    liveness.mark(liveness.LOADING_MODEL)
+    path = resolve_prior(config.prior_checkpoint)
     prior = DiffusionPrior.from_checkpoint(path, map_location=device).to(device).eval()
     return PriorTargets(
         prior,

@@ -1,4 +1,4 @@
-"""The regularizer and the schedules of the paper's loss (shared/DESIGN.md)."""
+"""The regularizer and the schedules of the paper's loss (docs/METHOD.md, "Loss")."""
 
 from __future__ import annotations
 

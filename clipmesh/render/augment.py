@@ -1,4 +1,4 @@
-"""Image-space augmentations of the paper (shared/DESIGN.md, "Augmentations").
+"""Image-space augmentations of the paper (docs/METHOD.md, "Augmentations").
 
 Random backgrounds behind each view, the over-operator, antialiased downsampling of the 512^2
 renders to CLIP's input size, and the Gaussian blur of the texture maps. Images are
@@ -193,7 +193,7 @@ def random_backgrounds(
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> torch.Tensor:
-    """One random background per view (DESIGN.md; after Dream Fields): [B,H,W,3] in [0, 1].
+    """One random background per view (after Dream Fields; docs/METHOD.md): [B,H,W,3] in [0, 1].
 
     Each view draws its kind uniformly from ``kinds``. With ``style="reference"``, as the
     reference implementation (CLIP-Mesh ``utils/camera.py`` ``get_random_bg``) makes them,
@@ -304,7 +304,7 @@ def composite(rgb: torch.Tensor, alpha: torch.Tensor, background: torch.Tensor) 
 def downsample(
     images: torch.Tensor, size: int | tuple[int, int], mode: str = "bicubic"
 ) -> torch.Tensor:
-    """Antialiased resize of [B,H,W,C] images to [B,size,size,C] (DESIGN.md: "Lanczos-like").
+    """Antialiased resize of [B,H,W,C] images to [B,size,size,C] (docs/METHOD.md, "Augmentations").
 
     ``torch.nn.functional.interpolate`` with ``antialias=True``: when shrinking, the kernel is
     stretched by the scale factor (a proper low-pass filter, as PIL's ``Image.resize``, which it
@@ -354,7 +354,7 @@ def gaussian_kernel(
 def gaussian_blur(
     tex: torch.Tensor, kernel: int = 5, sigma: float = 3.0, padding: str = "reflect"
 ) -> torch.Tensor:
-    """Separable Gaussian blur of texture maps (DESIGN.md: kernel 5, sigma 3).
+    """Separable Gaussian blur of texture maps (docs/METHOD.md: kernel 5, sigma 3).
 
     Args:
         tex: [H,W,C] or [B,H,W,C] (channels last, any C: RGBA, normals).

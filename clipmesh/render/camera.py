@@ -6,7 +6,7 @@ right; ``proj`` is an OpenGL projection (clip space, z/w = -1 at the near plane,
 plane) from a vertical field of view. Points are transformed as column vectors:
 ``clip = proj @ view @ [x, y, z, 1]``.
 
-Random views follow shared/DESIGN.md ("Cameras"): they orbit the scene centre at a distance
+Random views follow docs/METHOD.md ("Cameras"): they orbit the scene centre at a distance
 measured in units of the scene's bounding-sphere radius; azimuth uniform in 0-360 deg (0 puts
 the camera on the -Y side, the scene's front, looking towards +Y; azimuth grows
 counter-clockwise seen from above, so 90 deg is the +X side); elevation 90 deg * Beta(1, 5);
@@ -247,7 +247,7 @@ def orbit_eye(
     azimuth_deg: torch.Tensor,
     elevation_deg: torch.Tensor,
 ) -> torch.Tensor:
-    """[B,3] camera positions on a sphere around ``centre`` [3] (DESIGN.md's angles).
+    """[B,3] camera positions on a sphere around ``centre`` [3] (docs/METHOD.md, "Cameras").
 
     Azimuth 0 is the -Y side (the front), 90 the +X side (counter-clockwise seen from above);
     elevation 0 is the horizon, 90 straight above. ``distance``, the angles: [B].
@@ -292,7 +292,7 @@ def sample_cameras(
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> Cameras:
-    """The paper's random training views (shared/DESIGN.md, "Cameras"), square images.
+    """The paper's random training views (docs/METHOD.md, "Cameras"), square images.
 
     Args:
         n: number of views B.
@@ -302,7 +302,7 @@ def sample_cameras(
             cameras on any target ``device``.
         centre: [3] the point looked at: the bounding-sphere centre of the scene (world).
         radius: the bounding-sphere radius: ``distance``, ``near`` and ``far`` are in units of
-            it. DESIGN's 5-12 is for a "unit-size" object, which we read as radius 1 (the
+            it. The reference's 5-12 is for a "unit-size" object, which we read as radius 1 (the
             reference code scales its template so that its bounding box is [-1, 1]^3; for the
             sphere template that is a bounding-sphere radius of 1).
         azimuth: degrees, uniform in [lo, hi).
@@ -383,7 +383,7 @@ def _orthonormal_frame(n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def light_directions(
     cameras: Cameras, generator: torch.Generator, centre: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """Random point-light positions [B,3] around the cameras (DESIGN.md: "cosine sampling").
+    """Random point-light positions [B,3] around the cameras (docs/METHOD.md, "Cameras").
 
     For each camera the light's direction from the centre is drawn from the cosine-weighted
     hemisphere around the unit vector from the centre to the camera (density cos(theta) / pi,
@@ -427,7 +427,7 @@ def image_offsets(
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> torch.Tensor:
-    """Random shifts of the object in the image (DESIGN.md: "random offset of the object").
+    """Random shifts of the object in the image (docs/METHOD.md, "Cameras").
 
     Returns:
         [B,2] (dx, dy) uniform in [-max_offset, max_offset], in NDC units: 1 is half the image
@@ -446,7 +446,7 @@ def reposition_shifts(
     dtype: torch.dtype = torch.float32,
     device: torch.device | str | None = None,
 ) -> torch.Tensor:
-    """Random world-space moves of the object (DESIGN.md: "random repositioning").
+    """Random world-space moves of the object (docs/METHOD.md, "Cameras").
 
     The reference (``utils/camera.py``, ``CameraBatch.__getitem__``) translates the object by
     ``U(-limit, limit)`` along the world's horizontal x axis and its up axis, whatever the

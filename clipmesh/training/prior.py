@@ -205,7 +205,9 @@ def validation_cosine(
     """Mean cosine between sampled and true image embeddings. text, image (k, d) normalized.
 
     ``ddim`` True: DDIM (eta 0) with ``steps`` steps; False: ancestral sampling (``steps`` None
-    = all T). The draws come from a generator seeded with ``seed``, on the CPU.
+    = all T). The conditioning is kept at every step (the conditional model is what training
+    fits; the sampler's default drops it at random). The draws come from a generator seeded
+    with ``seed``, on the CPU.
     """
     was_training = prior.training
     prior.eval()
@@ -213,9 +215,11 @@ def validation_cosine(
     generator = torch.Generator().manual_seed(seed)
     text = text.to(device)
     if ddim:
-        sampled = prior.sample_ddim(text, steps=steps or 50, generator=generator)
+        sampled = prior.sample_ddim(
+            text, steps=steps or 50, generator=generator, cond_drop_prob=0.0
+        )
     else:
-        sampled = prior.sample(text, steps=steps, generator=generator)
+        sampled = prior.sample(text, steps=steps, generator=generator, cond_drop_prob=0.0)
     prior.train(was_training)
     return float(F.cosine_similarity(sampled.cpu(), image.cpu(), dim=-1).mean())
 

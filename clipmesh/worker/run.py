@@ -468,6 +468,7 @@ class Worker:
                     OutOfMemory,
                     generate,
                     load_guidance,
+                    load_prior,
                     pick_device,
                 )
                 from ..optim.memory import is_out_of_memory, out_of_memory_message
@@ -487,8 +488,27 @@ class Worker:
                     "internal", f"{type(error).__name__}: {error}", traceback.format_exc()
                 )
             return self.fail("memory", out_of_memory_message(pick_device(config.device)))
+        prior = None  # generate's prompt -> targets, where the config names a prior
         try:
-            result = generate(scene, config, on_progress=self.on_progress, guidance=guidance)
+            # Likewise the diffusion prior: a prior for a CLIP model the guidance lacks, or a
+            # checkpoint file that is not there, is input; its weights missing offline are
+            # offline; both before the run starts.
+            if config.prior_weight > 0 and config.prior_checkpoint:
+                prior = load_prior(config, guidance)
+        except OfflineError as error:
+            return self.fail("offline", str(error))
+        except (ValueError, FileNotFoundError) as error:
+            return self.fail("input", f"cannot load the diffusion prior: {error}")
+        except Exception as error:
+            if not is_out_of_memory(error):
+                return self.fail(
+                    "internal", f"{type(error).__name__}: {error}", traceback.format_exc()
+                )
+            return self.fail("memory", out_of_memory_message(pick_device(config.device)))
+        try:
+            result = generate(
+                scene, config, on_progress=self.on_progress, guidance=guidance, prior=prior
+            )
         except _Gone:
             raise
         except OfflineError as error:

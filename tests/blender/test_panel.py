@@ -104,6 +104,21 @@ def test_start_config_is_a_valid_engine_config(settings, extension):
     assert built.prior_weight == pytest.approx(0.33) and built.prior_checkpoint == "/tmp/prior.pt"
 
 
+def test_the_paper_preset_switches_the_published_prior_on(settings, extension):
+    scene_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_objects")
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    settings.preset = "paper"
+    assert settings.use_prior and settings.prior_checkpoint == ""
+    name, overrides = scene_objects.config_overrides(settings)
+    built = config.preset(name, **overrides)
+    # An empty Prior Weights field is the published prior, by name, at the reference's weight.
+    assert built.prior_checkpoint == "paper" and built.prior_weight == pytest.approx(0.33)
+    settings.preset = "draft"
+    assert not settings.use_prior
+    name, overrides = scene_objects.config_overrides(settings)
+    assert config.preset(name, **overrides).prior_weight == 0.0
+
+
 def test_start_config_carries_the_camera_framing(settings, extension):
     scene_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_objects")
     config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")

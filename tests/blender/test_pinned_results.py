@@ -15,7 +15,10 @@ under most other transforms; that solve was the one change of results the refact
 on this scene it is exact, so the digests made before the refactor held through it. Issue 16
 changed the results on purpose (Blender's normals and MikkTSpace tangents in the renderer, the
 exported maps filled) and pinned them again, on an AVX2 machine: the AVX512 digests of before
-could not be remade there and were dropped.
+could not be remade there and were dropped. The paper's views changed them once more, on
+purpose: the run takes the draft preset, which shares the paper preset's views, and those
+became the reference implementation's (its integer focal length's lens, its backgrounds); the
+digests were made again from that code, on the same AVX2 machine kind.
 
 The pins are SHA-256 digests of the arrays Blender holds after the run (result vertices, the
 albedo and normal pixels), keyed by what makes float results differ between machines: the
