@@ -1,4 +1,4 @@
-"""Beyond text, end to end (issue 17): runs guided by a reference image, or pushed from a
+"""Beyond text, end to end: runs guided by a reference image, or pushed from a
 negative, with the shipped offline model, judged as the text runs are (clipmesh.eval.judges).
 
 - An image of a primitive, rendered by our renderer in a shape and colour no text names (the
@@ -7,7 +7,7 @@ negative, with the shipped offline model, judged as the text runs are (clipmesh.
 - "a red cube" with the negative "red" ends less red than the same run, same seed, without it:
   a texture-only run on the cube primitive, so that the colour is all that can change.
 
-Each run is the end-to-end settings at fewer iterations: about 50 CPU seconds for the image
+Each run is the end-to-end settings at fewer iterations: about 30 CPU seconds for the image
 run, 10 for each texture run.
 """
 
@@ -30,8 +30,10 @@ from clipmesh.targets import Target
 
 pytestmark = pytest.mark.slow(seconds=35)  # each test
 
-#: Iterations of each run here: enough for the shape to leave the sphere.
-ITERATIONS = 300
+#: Iterations of the image run: enough for the shape to leave the sphere. At 200 its chamfer
+#: distance to the cone falls to 0.28 of the template's (0.24 at 300) against the 0.5 asserted,
+#: and it lies nearer the cone than the sphere (0.21 against 0.62).
+ITERATIONS = 200
 
 
 def redness(albedo: np.ndarray) -> float:
