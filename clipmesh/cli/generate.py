@@ -128,6 +128,19 @@ def add_parser(subparsers) -> None:
         action="store_true",
         help="never download weights: only cached and local ones (sets HF_HUB_OFFLINE=1)",
     )
+    add_prior_options(parser)
+    for flag in ABLATION_FLAGS:
+        parser.add_argument(
+            "--" + flag.replace("_", "-"),
+            action="store_true",
+            help="ablation: switch off " + ABLATION_FLAGS[flag].replace("_", " "),
+        )
+    parser.set_defaults(run=run)
+
+
+def add_prior_options(parser: argparse.ArgumentParser) -> None:
+    """The diffusion prior's options (``--prior``, ``--no-prior``, ``--prior-model``,
+    ``--prior-steps``) as ``config_from_args`` reads them: ``generate`` and ``eval run``."""
     prior = parser.add_mutually_exclusive_group()
     prior.add_argument(
         "--prior",
@@ -150,13 +163,6 @@ def add_parser(subparsers) -> None:
         type=int,
         help="DDIM steps for the prior's sampling (default: full sampling)",
     )
-    for flag in ABLATION_FLAGS:
-        parser.add_argument(
-            "--" + flag.replace("_", "-"),
-            action="store_true",
-            help="ablation: switch off " + ABLATION_FLAGS[flag].replace("_", " "),
-        )
-    parser.set_defaults(run=run)
 
 
 def config_from_args(args: argparse.Namespace) -> Config:

@@ -48,7 +48,13 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from ..cli.generate import ABLATION_FLAGS, INT_OPTIONS, build_scene, config_from_args
+from ..cli.generate import (
+    ABLATION_FLAGS,
+    INT_OPTIONS,
+    add_prior_options,
+    build_scene,
+    config_from_args,
+)
 from ..io.atomic import atomic_write
 from ..io.export import write_json, write_objects, write_png, write_preview_grid
 from ..optim.config import PRESETS, Config
@@ -371,17 +377,7 @@ def add_parser(subparsers) -> None:
     for name in INT_OPTIONS:
         parser.add_argument("--" + name.replace("_", "-"), type=int)
     parser.add_argument("--device", help="auto (default), cpu, cuda or mps")
-    prior = parser.add_mutually_exclusive_group()
-    prior.add_argument(
-        "--prior",
-        metavar="NAME|FILE",
-        dest="prior_checkpoint",
-        help="the diffusion prior: a published prior's name or a checkpoint file (default: the "
-        "preset's; the paper preset's is the published 'paper' prior)",
-    )
-    prior.add_argument("--no-prior", action="store_true", help="run without the diffusion prior")
-    parser.add_argument("--prior-model", help="the CLIP model the prior was trained for")
-    parser.add_argument("--prior-steps", type=int, help="DDIM steps of the prior's sampling")
+    add_prior_options(parser)
     for flag, switch in ABLATION_FLAGS.items():
         parser.add_argument(
             "--" + flag.replace("_", "-"),

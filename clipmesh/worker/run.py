@@ -36,7 +36,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
@@ -474,37 +474,33 @@ class Worker:
                 from ..optim.memory import is_out_of_memory, out_of_memory_message
         except ModuleNotFoundError as error:
             return self.fail("setup", _missing_module(error))
-        try:
-            # Loaded first, so that a model name or weights file that does not exist is the
-            # user's input to fix, not an internal error with a traceback.
-            guidance = load_guidance(config)
-        except OfflineError as error:
-            return self.fail("offline", str(error))
-        except (ValueError, FileNotFoundError) as error:
-            return self.fail("input", f"cannot load the CLIP model: {error}")
-        except Exception as error:
-            if not is_out_of_memory(error):
-                return self.fail(
-                    "internal", f"{type(error).__name__}: {error}", traceback.format_exc()
-                )
-            return self.fail("memory", out_of_memory_message(pick_device(config.device)))
+
+        def load(what: str, build: Callable[[], Any]) -> tuple[Any, int | None]:
+            """(``build()``, None), or (None, the exit code of its failure): weights missing
+            offline are offline; a name or file that does not exist, or a prior for a CLIP
+            model the guidance lacks, is the user's input to fix, not an internal error with
+            a traceback."""
+            try:
+                return build(), None
+            except OfflineError as error:
+                return None, self.fail("offline", str(error))
+            except (ValueError, FileNotFoundError) as error:
+                return None, self.fail("input", f"cannot load {what}: {error}")
+            except Exception as error:
+                if not is_out_of_memory(error):
+                    trace = traceback.format_exc()
+                    return None, self.fail("internal", f"{type(error).__name__}: {error}", trace)
+                return None, self.fail("memory", out_of_memory_message(pick_device(config.device)))
+
+        # The models are loaded before the run starts, so that each failure is said first.
+        guidance, failed = load("the CLIP model", lambda: load_guidance(config))
+        if failed is not None:
+            return failed
         prior = None  # generate's prompt -> targets, where the config names a prior
-        try:
-            # Likewise the diffusion prior: a prior for a CLIP model the guidance lacks, or a
-            # checkpoint file that is not there, is input; its weights missing offline are
-            # offline; both before the run starts.
-            if config.prior_weight > 0 and config.prior_checkpoint:
-                prior = load_prior(config, guidance)
-        except OfflineError as error:
-            return self.fail("offline", str(error))
-        except (ValueError, FileNotFoundError) as error:
-            return self.fail("input", f"cannot load the diffusion prior: {error}")
-        except Exception as error:
-            if not is_out_of_memory(error):
-                return self.fail(
-                    "internal", f"{type(error).__name__}: {error}", traceback.format_exc()
-                )
-            return self.fail("memory", out_of_memory_message(pick_device(config.device)))
+        if config.prior_weight > 0 and config.prior_checkpoint:
+            prior, failed = load("the diffusion prior", lambda: load_prior(config, guidance))
+            if failed is not None:
+                return failed
         try:
             result = generate(
                 scene, config, on_progress=self.on_progress, guidance=guidance, prior=prior
