@@ -190,21 +190,21 @@ def statistics(images: np.ndarray) -> dict[str, float | np.ndarray]:
 
 
 @pytest.fixture(scope="module")
-def backgrounds() -> dict[str, dict[str, np.ndarray]]:
+def backgrounds() -> dict[str, dict[str, dict]]:
+    """Per kind, the statistics of the reference's backgrounds and of ours (PER_KIND each)."""
     rng = np.random.default_rng(0)
     generator = torch.Generator().manual_seed(0)
     out = {}
     for kind in ("noise", "checkerboard", "solid"):
         reference = reference_backgrounds(kind, PER_KIND, rng)
         ours = random_backgrounds(PER_KIND, SIZE, SIZE, generator, (kind,), style="reference")
-        out[kind] = {"reference": reference, "ours": ours.numpy()}
+        out[kind] = {"reference": statistics(reference), "ours": statistics(ours.numpy())}
     return out
 
 
 @pytest.mark.parametrize("kind", ["noise", "checkerboard", "solid"])
 def test_backgrounds_have_the_references_statistics(backgrounds, kind):
-    reference = statistics(backgrounds[kind]["reference"])
-    ours = statistics(backgrounds[kind]["ours"])
+    reference, ours = backgrounds[kind]["reference"], backgrounds[kind]["ours"]
     assert ours["mean"] == pytest.approx(reference["mean"], rel=0.1)
     if kind == "solid":
         assert ours["std"] < 1e-9 and reference["std"] < 1e-9  # one colour: rounding only
@@ -220,10 +220,10 @@ def test_the_reference_noise_is_nearly_flat_grey(backgrounds):
     """What sets the reference's noise apart from the contrast style: a std of a few
     hundredths around 0.5 (uniform noise averaged by its wide kernels)."""
     reference = backgrounds["noise"]["reference"]
-    assert 0.02 < statistics(reference)["std"] < 0.08
-    assert abs(reference.mean() - 0.5) < 0.01
+    assert 0.02 < reference["std"] < 0.08
+    assert abs(reference["mean"] - 0.5) < 0.01
     contrast = random_backgrounds(64, SIZE, SIZE, torch.Generator().manual_seed(1), ("noise",))
-    assert statistics(contrast.numpy())["std"] > 3 * statistics(reference)["std"]
+    assert statistics(contrast.numpy())["std"] > 3 * reference["std"]
 
 
 def test_each_kind_is_a_third_of_the_backgrounds():

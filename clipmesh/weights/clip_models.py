@@ -30,6 +30,7 @@ from .hub import (
     OfflineError,
     cached_hub_file,
     download_hub_file,
+    fetch_hub_file,
     offline_message,
     offline_reason,
 )
@@ -167,26 +168,33 @@ def _fetch_tag_weights(
         return url_target
 
     # open_clip prefers the Hub over the plain URL where a tag has both; so does this.
-    files = [(repo_id, candidates)] if hf_hub else [("", [url])]
     weights_name = candidates[0] if hf_hub else os.path.basename(url)
     what = f"CLIP model {model_name!r} with pretrained weights {tag!r}"
     hint = (
         "Or save the file anywhere and pass its path instead of the tag: ModelSpec(name="
         f"{_quickgelu_name(model_name, pretrained_cfg)!r}, pretrained='/path/to/{weights_name}')."
     )
+    if hf_hub:
+        return fetch_hub_file(
+            what,
+            repo_id,
+            candidates,
+            hint=hint,
+            cache_dir=cache_dir,
+            offline=offline,
+            library_name="open_clip",
+            library_version=open_clip.__version__,
+        )
     reason = offline_reason(offline)
     if reason is None:
         try:
-            if hf_hub:
-                return _download_model_file(repo_id, candidates, cache_dir)
             liveness.mark(liveness.DOWNLOADING, 0)  # open_clip's own loop marks nothing more
             return open_clip.pretrained.download_pretrained_from_url(
                 url, cache_dir=None if cache_dir is None else str(cache_dir)
             )
-        except HubUnreachable as error:
-            reason = f"the Hugging Face Hub could not be reached: {error}"
         except urllib.error.URLError as error:
             reason = f"{url} could not be reached: {error}"
+    files = [("", [url])]
     raise OfflineError(
         offline_message(what, files, None if cache_dir is None else str(cache_dir), reason, hint)
     )

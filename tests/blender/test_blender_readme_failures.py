@@ -169,17 +169,28 @@ def test_a_worker_that_dies_or_sends_garbage(bpy, scene, session_module, tmp_pat
     return produced
 
 
+def _hung_run(bpy, session_module, tmp_path, worker_python, case: str) -> str:
+    """The message of a run whose fake worker ``case`` hangs, ended by a 1 s watchdog; a run
+    that is never ended fails after 10 s instead of hanging the suite."""
+    obj = cube(bpy, "Cube")
+    settings = fake_worker(tmp_path, worker_python, case)
+    settings.hang_timeout_s = 1.0
+    start = time.monotonic()
+
+    def on_status(status):
+        assert time.monotonic() - start < 10, status.message
+
+    status = session_module.Session.start(bpy.context, [obj], settings).run_blocking(on_status)
+    assert status.state == "failed", status.message
+    return status.message
+
+
 @triggers(
     "the worker stopped responding (nothing for ... s) and was ended; the result so far stays"
 )
 def test_a_worker_that_goes_silent(bpy, scene, session_module, tmp_path, worker_python):
     """One progress report, then nothing, not even a heartbeat: the watchdog ends it."""
-    obj = cube(bpy, "Cube")
-    settings = fake_worker(tmp_path, worker_python, "waits")
-    settings.hang_timeout_s = 1.0
-    status = session_module.Session.start(bpy.context, [obj], settings).run_blocking()
-    assert status.state == "failed", status.message
-    return [status.message]
+    return [_hung_run(bpy, session_module, tmp_path, worker_python, "waits")]
 
 
 @triggers(
@@ -187,17 +198,7 @@ def test_a_worker_that_goes_silent(bpy, scene, session_module, tmp_path, worker_
 )
 def test_a_worker_that_beats_but_does_not_move(bpy, scene, session_module, tmp_path, worker_python):
     """Its heartbeat thread beats on, its main thread is blocked: the mark never moves."""
-    obj = cube(bpy, "Cube")
-    settings = fake_worker(tmp_path, worker_python, "stuck")
-    settings.hang_timeout_s = 1.0
-    start = time.monotonic()
-
-    def on_status(status):  # a run that is never ended fails here instead of hanging
-        assert time.monotonic() - start < 10, status.message
-
-    status = session_module.Session.start(bpy.context, [obj], settings).run_blocking(on_status)
-    assert status.state == "failed", status.message
-    return [status.message]
+    return [_hung_run(bpy, session_module, tmp_path, worker_python, "stuck")]
 
 
 @triggers("A generation is already running")
