@@ -88,13 +88,12 @@ extension: | $(STAMP)
 # script (bpy module, worker from .venv); writes the .blend, the .glb and a preview image.
 DEMO_OUT := out/demo
 DEMO_PROMPT := a red cube
-# Runs are bit-reproducible on one machine kind; with this seed the judge names the result
-# (make demo-check), with seeds 0 and 1 it takes it for a red pyramid.
-DEMO_SEED := 2
+# The default seed (0): runs are bit-reproducible on one machine kind, and the demo shows what
+# a user's first run gives, not a seed picked for its judge.
 demo: $(STAMP)
 	mkdir -p $(DEMO_OUT)
 	$(PY) scripts/generate.py --prompt "$(DEMO_PROMPT)" --clip offline-shapes --offline \
-	  --device cpu --preset offline --seed $(DEMO_SEED) \
+	  --device cpu --preset offline \
 	  --out $(DEMO_OUT)/demo.blend --glb $(DEMO_OUT)/demo.glb --preview $(DEMO_OUT)/demo.png
 
 # What the end-to-end judge (offline-shapes-eval, held-out pose) names the demo's result.

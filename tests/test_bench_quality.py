@@ -7,12 +7,17 @@ from __future__ import annotations
 
 import json
 from collections import Counter
+from pathlib import Path
 
+import numpy as np
 import torch
 
 from clipmesh.bench import quality
 from clipmesh.bench.__main__ import main
-from clipmesh.guidance.shipped import COLOURS, SHAPES, caption
+from clipmesh.guidance.shipped import COLOURS, SHAPES, caption, classes
+
+#: A new user's default scene in Blender, rendered by tools/render_blender_shapes.py.
+DEFAULT_SCENE = Path(__file__).resolve().parent / "data" / "blender_default.npz"
 
 #: The end-to-end test's prompts (tests/test_end_to_end.py), which the benchmark avoids.
 END_TO_END_PROMPTS = {
@@ -71,3 +76,28 @@ def test_the_command_prints_json_alone_on_stdout(capsys):
     out = capsys.readouterr().out
     result = json.loads(out)  # nothing else on stdout
     _check(result, 1)
+
+
+def test_references_are_each_prompts_own_render_and_the_run_has_no_text(monkeypatch):
+    images = quality.reference_images(DEFAULT_SCENE)
+    assert set(images) == set(classes())  # every class of the vocabulary has its render
+    with np.load(DEFAULT_SCENE) as data:
+        first_red_cube = list(data["labels"]).index(classes().index(("cube", "red")))
+        expected = data["images"][first_red_cube] / np.float32(255)
+    assert np.array_equal(images["cube", "red"], expected)
+
+    seen = []
+    real_run = quality.end_to_end_run
+
+    def spy(prompt, seed, **kwargs):
+        seen.append((prompt, kwargs["images"]))
+        return real_run(prompt, seed, **kwargs)
+
+    monkeypatch.setattr(quality, "end_to_end_run", spy)
+    result = quality.run(prompts=1, iterations=1, references=DEFAULT_SCENE)
+    _check(result, 1)
+    assert result["references"] == DEFAULT_SCENE.name
+    ((prompt, targets),) = seen
+    shape, colour = quality.PROMPTS[0]
+    assert prompt == "" and len(targets) == 1
+    assert np.array_equal(targets[0].image, images[shape, colour])

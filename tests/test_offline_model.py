@@ -1,9 +1,11 @@
-"""The shipped shapes-and-colours CLIP models (clipmesh/guidance/shipped.py, issue 7).
+"""The shipped shapes-and-colours CLIP models (clipmesh/guidance/shipped.py).
 
 They load by name with no network, through ClipGuidance's ordinary open_clip path; on fresh
 renders of coloured primitives (a seed no training run used) they retrieve the right caption
-among all shape x colour captions; they are small, differ from each other, and their training
-(clipmesh.training.offline_clip) is deterministic. Their vocabulary's grey is the renderer's
+among all shape x colour captions, and on Blender's Cycles renders of a set-up their training
+never used (tests/data/blender_held_out.npz, made by tools/render_blender_shapes.py) as well;
+they are small, differ from each other, and their training (clipmesh.training.offline_clip) is
+deterministic, with or without another renderer's images. Their vocabulary's grey is the renderer's
 untextured grey, and it is listed without importing torch.
 """
 
@@ -21,15 +23,35 @@ import torch
 
 from clipmesh.geometry import primitives, validate_mesh
 from clipmesh.guidance import ClipGuidance, ModelSpec
-from clipmesh.guidance.shipped import COLOURS, MODELS_DIR, SHIPPED_MODELS, shipped_model_dir
+from clipmesh.guidance.shipped import (
+    COLOURS,
+    MODELS_DIR,
+    SHIPPED_MODELS,
+    classes,
+    shipped_model_dir,
+)
 from clipmesh.render.renderer import UNTEXTURED_GREY
-from clipmesh.training.offline_clip import TrainingRun, retrieval_accuracy, train, train_and_save
+from clipmesh.training.offline_clip import (
+    TrainingRun,
+    rendered_set_accuracy,
+    retrieval_accuracy,
+    train,
+    train_and_save,
+)
+from clipmesh.training.offline_renders import draw_rendered, load_rendered_set
 
 MAX_BYTES = 10 * 1024 * 1024
 # Training seeds are 1 and 2 (pool renders, batches) and their evaluation seeds 1001-1004:
 # this one is new.
-MIN_ACCURACY = 0.9  # issue 7
+MIN_ACCURACY = 0.9
 FRESH_SEED = 777
+DATA = Path(__file__).resolve().parent / "data"
+#: Cycles renders of a rig the training never used: turntable camera, two spot lights, gradient
+#: world, checker floor, Khronos PBR Neutral or contrast looks; two per class.
+BLENDER_HELD_OUT = DATA / "blender_held_out.npz"
+#: The shipped models caption 0.62 and 0.71 of them right (models trained on our renderer
+#: alone: 0.10 and 0.12); the goal is 0.8 (docs/OFFLINE_MODEL.md, "Measured").
+MIN_BLENDER_ACCURACY = 0.6
 
 
 @pytest.fixture(autouse=True)
@@ -45,6 +67,24 @@ def test_shipped_model_retrieves_captions_of_fresh_renders(name):
     # The shipped models reach 0.94-0.97 on fresh seeds (docs/OFFLINE_MODEL.md).
     assert accuracy >= MIN_ACCURACY, (
         f"{name}: caption retrieval accuracy {accuracy:.3f} < {MIN_ACCURACY}"
+    )
+
+
+def test_the_held_out_blender_set_is_every_class_twice_from_its_own_rig():
+    # What the next test's figure means: 54 classes, two renders each, not the training rig.
+    rendered = load_rendered_set(BLENDER_HELD_OUT, 128)
+    assert rendered.rig == "held-out"
+    assert rendered.images.shape == (108, 128, 128, 3)
+    assert torch.bincount(rendered.labels, minlength=54).tolist() == [2] * 54
+    assert len(classes()) == 54
+
+
+@pytest.mark.parametrize("name", sorted(SHIPPED_MODELS))
+def test_shipped_model_captions_blender_renders_of_a_set_up_it_never_saw(name):
+    guidance = ClipGuidance([ModelSpec(name, None)])
+    accuracy = rendered_set_accuracy(guidance, BLENDER_HELD_OUT)
+    assert accuracy >= MIN_BLENDER_ACCURACY, (
+        f"{name}: {accuracy:.3f} of the held-out Blender renders captioned right"
     )
 
 
@@ -121,6 +161,51 @@ def test_training_is_deterministic():
     assert _digest(a) == _digest(b)
     assert [e["loss"] for e in log_a["steps"]] == [e["loss"] for e in log_b["steps"]]
     assert _digest(other[0]) != _digest(a)  # the seed matters: the check can fail
+
+
+def _tiny_rendered_set(path: Path, seed: int = 0) -> Path:
+    """A file in tools/render_blender_shapes.py's layout: each class once, 16 px, its own
+    colour everywhere but a dark border."""
+    from clipmesh.guidance.shipped import COLOURS
+
+    images = np.zeros((54, 16, 16, 3), dtype=np.uint8)
+    for label, (_, colour) in enumerate(classes()):
+        images[label, 2:-2, 2:-2] = np.round(255 * np.asarray(COLOURS[colour]))
+    images[:, 2:-2, 2] = seed  # the left column tells a mirrored image
+    meta = json.dumps({"rig": "test", "scenes": []})
+    np.savez_compressed(path, images=images, labels=np.arange(54), meta=np.asarray(meta))
+    return path
+
+
+def test_a_rendered_set_is_drawn_by_class_resized_and_sometimes_mirrored(tmp_path):
+    rendered = load_rendered_set(_tiny_rendered_set(tmp_path / "set.npz", seed=200), 32)
+    assert rendered.images.shape == (54, 32, 32, 3) and rendered.rig == "test"
+    generator = torch.Generator().manual_seed(0)
+    drawn = draw_rendered(rendered, [7] * 40, generator)
+    assert drawn.shape == (40, 32, 32, 3)
+    own = rendered.images[7].float()
+    mirrored = [bool(torch.equal(d, own.flip(1))) for d in drawn]
+    assert all(torch.equal(d, own) or m for d, m in zip(drawn, mirrored, strict=True))
+    assert 5 < sum(mirrored) < 35  # about half of them
+
+
+def test_training_with_a_rendered_set_is_deterministic_and_uses_it(tmp_path):
+    first = _tiny_rendered_set(tmp_path / "a.npz", seed=0)
+    second = _tiny_rendered_set(tmp_path / "b.npz", seed=250)
+    torch.use_deterministic_algorithms(True)
+    try:
+        kwargs = dict(steps=2, views_per_shape=2, warmup=1, log_every=1, views_per_class=2)
+        runs = [train(seed=5, rendered=first, **kwargs) for _ in range(2)]
+        other = train(seed=5, rendered=second, **kwargs)
+    finally:
+        torch.use_deterministic_algorithms(False)
+    (a, _, log_a), (b, _, _) = runs
+    assert _digest(a) == _digest(b)
+    assert "rendered_batch_accuracy" in log_a["steps"][0]
+    # The images of the set reach the model: another set trains other weights.
+    assert _digest(other[0]) != _digest(a)
+    with pytest.raises(ValueError, match="rendered_views_per_class"):
+        train(seed=5, rendered=first, rendered_views_per_class=2, **kwargs)
 
 
 def test_a_training_run_writes_a_loadable_model_folder(tmp_path):

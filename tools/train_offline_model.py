@@ -1,9 +1,14 @@
-"""Train the shipped shapes-and-colours CLIP models (docs/OFFLINE_MODEL.md; issue 7).
+"""Train the shipped shapes-and-colours CLIP models (docs/OFFLINE_MODEL.md).
 
 The command line of ``clipmesh.training.offline_clip.train_and_save``: the data, the model and
 the loss are described there and in ``clipmesh.training.offline_renders``. The model folder
 (``open_clip_config.json``, ``open_clip_model.safetensors`` and the run's ``training.json``)
 goes to OUT/NAME, by default among the shipped models.
+
+Blender's share of the training images is rendered once by ``tools/render_blender_shapes.py``
+into the project's cache (``$CLIPMESH_CACHE``, else ~/.cache/clipmesh) the first time it is
+needed, then read from there; ``--rendered none`` trains on our renderer's images alone. The
+models are evaluated on the held-out Blender sets shipped in tests/data as well.
 
 Usage:
     python tools/train_offline_model.py --name offline-shapes --seed 1
@@ -23,8 +28,28 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
+from clipmesh.cache import cache_root  # noqa: E402
 from clipmesh.guidance.shipped import MODELS_DIR  # noqa: E402
 from clipmesh.training.offline_clip import VISION_TOWERS, TrainingRun, train_and_save  # noqa: E402
+from tools.render_blender_shapes import render_set  # noqa: E402
+
+#: Blender's training set: its rig, views of each of the 54 classes, stored size.
+BLENDER_TRAINING_SET = ("train", 48, 128)
+#: The held-out sets the models are measured on (tools/render_blender_shapes.py made them).
+EVAL_SETS = (
+    f"blender_held_out={ROOT / 'tests/data/blender_held_out.npz'}",
+    f"blender_default={ROOT / 'tests/data/blender_default.npz'}",
+)
+
+
+def default_rendered_set() -> Path:
+    """The cached Blender training set, rendered first if it is not there yet."""
+    rig, views, size = BLENDER_TRAINING_SET
+    path = cache_root() / "offline-renders" / f"blender-{rig}-{views}x54-{size}px.npz"
+    if not path.is_file():
+        logging.info("rendering Blender's training set into %s (once)", path)
+        render_set(rig, views, size, path)
+    return path
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -49,18 +74,41 @@ def _parser() -> argparse.ArgumentParser:
         help="views of each class a step",
     )
     parser.add_argument(
+        "--rendered",
+        default="cache",
+        help="Blender's training set: 'cache' (rendered there once), a file, or 'none'",
+    )
+    parser.add_argument(
+        "--rendered-views-per-class",
+        type=int,
+        default=defaults["rendered_views_per_class"],
+        help="of the views of each class a step, how many from the rendered set",
+    )
+    parser.add_argument(
         "--threads", type=int, default=defaults["threads"], help="torch threads (results depend)"
     )
     parser.add_argument(
         "--eval-views", type=int, default=defaults["eval_views"], help="fresh views per caption"
     )
     parser.add_argument("--eval-seed", type=int, default=None, help="default: 1000 + seed")
+    parser.add_argument(
+        "--eval-set",
+        dest="eval_sets",
+        action="append",
+        default=None,
+        help="NAME=FILE of held-out renders (repeatable; default: the shipped Blender sets)",
+    )
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    if args.rendered == "cache":
+        args.rendered = str(default_rendered_set())
+    elif args.rendered == "none":
+        args.rendered = None
+    args.eval_sets = tuple(EVAL_SETS if args.eval_sets is None else args.eval_sets)
     # Every TrainingRun field has its option of the same name.
     run = TrainingRun(**{f.name: getattr(args, f.name) for f in fields(TrainingRun)})
     train_and_save(run, args.out)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -76,6 +77,11 @@ def main(argv: list[str] | None = None) -> int:
     quality.add_argument(
         "--iterations", type=int, help="override the 600 iterations a run (a smoke test)"
     )
+    quality.add_argument(
+        "--references",
+        type=Path,
+        help="generate from each prompt's render in this file alone (tests/data/blender_*.npz)",
+    )
     args = parser.parse_args(argv)
 
     if args.name == "quality":
@@ -86,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         # Its progress lines on stderr; other loggers' (open_clip's model loading) only warnings.
         logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(message)s")
         bench_quality.log.setLevel(logging.INFO)
-        result = bench_quality.run(args.prompts, args.iterations)
+        result = bench_quality.run(args.prompts, args.iterations, args.references)
         if args.json:
             json.dump(result, sys.stdout)
             sys.stdout.write("\n")

@@ -8,6 +8,11 @@ Prompt ``i`` runs with seed ``i``, under ``end_to_end_mode`` (two torch threads,
 algorithms, both restored after): the figures are the same from one run to the next on one
 machine and torch version.
 
+With ``references`` (a file of Blender renders, ``tools/render_blender_shapes.py``: the shipped
+``tests/data/blender_default.npz`` is a new user's default scene), each prompt's run has no text
+at all: its one reference image is that file's render of the prompt's shape and colour, and the
+judges are asked whether the result is what the image shows.
+
 Counts: ``caption_right``, the judge's top caption is the prompt; ``colour_right``, its colour
 word is the prompt's; ``shape_right``, the chamfer-closest primitive is the prompt's shape (so
 ``caption_right`` <= ``colour_right``). Progress goes to the ``logging`` logger of this module
@@ -18,7 +23,9 @@ from __future__ import annotations
 
 import logging
 import time
+from pathlib import Path
 
+import numpy as np
 import torch
 
 from ..eval.judges import (
@@ -31,7 +38,8 @@ from ..eval.judges import (
     end_to_end_settings,
     shape_distances,
 )
-from ..guidance.shipped import caption, parse_caption
+from ..guidance.shipped import caption, classes, parse_caption
+from ..targets import Target
 
 __all__ = ["PROMPTS", "run"]
 
@@ -54,15 +62,31 @@ PROMPTS = (
 )
 
 
-def run(prompts: int | None = None, iterations: int | None = None) -> dict:
+def reference_images(path: Path) -> dict[tuple[str, str], np.ndarray]:
+    """(shape, colour) -> the first [H,W,3] float32 sRGB image of that class in a file of
+    ``tools/render_blender_shapes.py``."""
+    pairs = classes()
+    with np.load(path) as data:
+        images, labels = data["images"], data["labels"]
+    found: dict[tuple[str, str], np.ndarray] = {}
+    for image, label in zip(images, labels, strict=True):
+        found.setdefault(pairs[int(label)], image.astype(np.float32) / 255.0)
+    return found
+
+
+def run(
+    prompts: int | None = None, iterations: int | None = None, references: Path | None = None
+) -> dict:
     """Generate and judge the first ``prompts`` of PROMPTS (all by default); returns JSON.
 
     ``iterations`` overrides the end-to-end settings' 600 (a smoke test of the plumbing; the
-    figures are then not the benchmark's).
+    figures are then not the benchmark's). ``references``: generate from each prompt's render
+    in that file alone, no text (module doc).
     """
     if prompts is not None and prompts < 1:
         raise ValueError(f"prompts must be at least 1, got {prompts}")
     chosen = PROMPTS if prompts is None else PROMPTS[:prompts]
+    images = reference_images(references) if references is not None else None
     started = time.perf_counter()
     rows = []
     with end_to_end_mode():
@@ -71,7 +95,11 @@ def run(prompts: int | None = None, iterations: int | None = None) -> dict:
         for seed, (shape, colour) in enumerate(chosen):
             prompt = caption(shape, colour)
             t0 = time.perf_counter()
-            scene, obj = end_to_end_run(prompt, seed, iterations=iterations)
+            if images is None:
+                scene, obj = end_to_end_run(prompt, seed, iterations=iterations)
+            else:
+                reference = Target(image=images[shape, colour], label=prompt)
+                scene, obj = end_to_end_run("", seed, iterations=iterations, images=[reference])
             generate_s = time.perf_counter() - t0
             scores = judge.scores(scene, obj)
             order = scores.argsort()[::-1]
@@ -124,5 +152,6 @@ def run(prompts: int | None = None, iterations: int | None = None) -> dict:
         "torch": torch.__version__,
         "judge": {"model": JUDGE_MODEL, "distance_radii": JUDGE_DISTANCE, "azimuths": AZIMUTHS},
         "settings": end_to_end_settings(iterations),
+        "references": None if references is None else Path(references).name,
         "prompts": rows,
     }

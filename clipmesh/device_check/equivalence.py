@@ -124,7 +124,7 @@ RENDER_GRAD_TOL = 3e-3
 #: encoders run under bf16 autocast (clip.py ``ClipGuidance._autocast``): 8-bit mantissas, u =
 #: 2^-9 = 2e-3 per operation, through the model's towers and the bicubic resize; the cosine
 #: moves by ~1e-3 (measured with the shipped offline model on the CPU under bf16 autocast: at
-#: most 2.2e-3 over seeds 0-3 at both sizes; in float32 on the same device it is
+#: most 5.3e-3 over seeds 0-3 at both sizes; in float32 on the same device it is
 #: bit-identical). Metric: |d loss| / max(1, |loss|), the absolute difference at a cosine's
 #: scale of 1.
 GENERATE_LOSS_TOL = 2e-2
@@ -134,9 +134,9 @@ GENERATE_LOSS_TOL = 2e-2
 #: that parameter's step: an elementwise comparison would fail on any device. Metric: 1 -
 #: cosine between the two update vectors (for pure sign steps, 2x the fraction of flipped
 #: steps). Measured with the shipped offline model on the CPU under bf16 autocast: at most
-#: 0.074 over seeds 0-3 at both sizes (about 4 % of the steps flipped); another CLIP model
-#: gives 0.6-0.94. 0.2: cosine >= 0.8, 10 % flips.
-GENERATE_UPDATE_TOL = 0.2
+#: 0.138 over seeds 0-3 at both sizes (about 7 % of the steps flipped); another CLIP model
+#: gives 0.6-0.94. 0.3: cosine >= 0.7, 15 % flips.
+GENERATE_UPDATE_TOL = 0.3
 
 #: Prior samples: a 2-layer causal transformer (LayerNorms, softmax, SwiGLU) once per step; the
 #: x_0 prediction and the DDIM / DDPM updates mix it with the previous sample with weights

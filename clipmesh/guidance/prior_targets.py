@@ -16,6 +16,7 @@ from pathlib import Path
 
 import torch
 
+from ..cache import cache_root
 from ..optim.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from ..weights.names import canonical_model_name
 from .clip import ClipGuidance
@@ -29,8 +30,7 @@ log = logging.getLogger(__name__)
 def default_cache_dir() -> Path:
     """Where sampled embeddings are kept: ``$CLIPMESH_CACHE/prior``, else
     ``~/.cache/clipmesh/prior``."""
-    root = os.environ.get("CLIPMESH_CACHE") or Path.home() / ".cache" / "clipmesh"
-    return Path(root) / "prior"
+    return cache_root() / "prior"
 
 
 def prior_member(clip_model: str, guidance: ClipGuidance) -> int:

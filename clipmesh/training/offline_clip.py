@@ -9,6 +9,9 @@ images are made). ``tools/train_offline_model.py`` is the command line of ``trai
   an extra loss teaches shape alone: an untextured grey render must rank "a <colour> <its
   shape>" first among the six shapes in that colour, so that untextured views pull the
   geometry toward the prompt's shape whatever its colour word.
+- Two renderers: with another renderer's set (``RenderedSet``, Blender's Cycles), the last
+  ``rendered_views_per_class`` of each class's views a step come from it, the others from the
+  project's renderer.
 - Loss: the symmetric InfoNCE of CLIP with its learnable temperature (logit scale), on batches
   holding each shape-colour class exactly once per ``views_per_class`` (so there are no false
   negatives).
@@ -32,9 +35,12 @@ import torch.nn.functional as F
 from ..guidance.shipped import COLOURS, SHAPES, TEMPLATES, caption, classes
 from ..render.renderer import UNTEXTURED_GREY
 from .offline_renders import (
+    RenderedSet,
     ShadingPool,
     composite_batch,
+    draw_rendered,
     jittered,
+    load_rendered_set,
     render_caption_views,
     render_pool,
 )
@@ -44,7 +50,9 @@ __all__ = [
     "TrainingRun",
     "build_model",
     "evaluate_folder",
+    "grey_shape_accuracy",
     "model_config",
+    "rendered_set_accuracy",
     "retrieval_accuracy",
     "save",
     "train",
@@ -141,17 +149,25 @@ class _Batch:
 
 
 def _draw_batch(
-    pool: ShadingPool, views_per_class: int, grey_per_shape: int, generator: torch.Generator
+    pool: ShadingPool,
+    views_per_class: int,
+    grey_per_shape: int,
+    generator: torch.Generator,
+    rendered: RenderedSet | None = None,
+    rendered_views_per_class: int = 0,
 ) -> _Batch:
-    """Every (shape, colour) class ``views_per_class`` times with a random template each, and
-    ``grey_per_shape`` untextured grey views of each shape against the six shapes in one
-    random colour word."""
+    """Every (shape, colour) class ``views_per_class`` times with a random template each (the
+    last ``rendered_views_per_class`` times from ``rendered``), and ``grey_per_shape``
+    untextured grey views of each shape against the six shapes in one random colour word."""
     pairs = classes()
     shape_names = list(SHAPES)
     colour_names = list(COLOURS)
-    shown = pairs * views_per_class
-    colours = torch.cat([jittered(COLOURS[c], 1, generator) for _, c in shown])
-    images = composite_batch(pool, [s for s, _ in shown], colours, generator)
+    own = pairs * (views_per_class - rendered_views_per_class)
+    colours = torch.cat([jittered(COLOURS[c], 1, generator) for _, c in own])
+    images = composite_batch(pool, [s for s, _ in own], colours, generator)
+    if rendered_views_per_class:
+        labels = list(range(len(pairs))) * rendered_views_per_class
+        images = torch.cat([images, draw_rendered(rendered, labels, generator)])
     templates = torch.randint(len(TEMPLATES), (len(pairs),), generator=generator)
     texts = [caption(s, c, int(t)) for (s, c), t in zip(pairs, templates, strict=True)]
     grey_shapes = [s for s in shape_names for _ in range(grey_per_shape)]
@@ -160,7 +176,11 @@ def _draw_batch(
     word = colour_names[int(torch.randint(len(colour_names), (1,), generator=generator))]
     shape_texts = [caption(s, word) for s in shape_names]
     return _Batch(
-        torch.cat([images, grey]), texts + shape_texts, len(pairs), len(shown), grey_shapes
+        torch.cat([images, grey]),
+        texts + shape_texts,
+        len(pairs),
+        len(pairs) * views_per_class,
+        grey_shapes,
     )
 
 
@@ -196,11 +216,15 @@ def train(
     warmup: int = 100,
     grey_per_shape: int = 2,
     views_per_class: int = 1,
+    rendered: Path | None = None,
+    rendered_views_per_class: int = 1,
     log_every: int = 50,
 ) -> tuple[torch.nn.Module, dict, dict]:
     """Train one model. Returns (model in eval mode, its open_clip config, a training log).
 
-    Each step shows every (shape, colour) class ``views_per_class`` times: images are scored
+    Each step shows every (shape, colour) class ``views_per_class`` times, the last
+    ``rendered_views_per_class`` of them from the other renderer's set at ``rendered`` (a
+    ``tools/render_blender_shapes.py`` file; None: our renderer's only): images are scored
     against the classes' captions (image -> text) and each caption against all images, its
     own class's views sharing the target (text -> image). The learning rate warms up over
     ``warmup`` steps, then decays on a cosine.
@@ -211,6 +235,12 @@ def train(
     pool = render_pool(views_per_shape, image_size, generator)
     render_s = time.perf_counter() - started
     _logger.info("rendered %d pool views in %.1f s", views_per_shape * len(SHAPES), render_s)
+    other = load_rendered_set(rendered, image_size) if rendered is not None else None
+    other_views = rendered_views_per_class if other is not None else 0
+    if not 0 <= other_views < views_per_class:
+        raise ValueError(
+            f"rendered_views_per_class must be in [0, {views_per_class}), got {other_views}"
+        )
 
     model = build_model(config, seed)
     tokenizer = _tokenizer(config)
@@ -221,7 +251,7 @@ def train(
         scale_lr = min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * step / steps))
         for group in optimizer.param_groups:
             group["lr"] = lr * scale_lr
-        batch = _draw_batch(pool, views_per_class, grey_per_shape, generator)
+        batch = _draw_batch(pool, views_per_class, grey_per_shape, generator, other, other_views)
         loss, logits, target, scale = _batch_loss(model, tokenizer, config, batch, views_per_class)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -229,13 +259,18 @@ def train(
         with torch.no_grad():
             model.logit_scale.clamp_(0, math.log(MAX_LOGIT_SCALE))
         if step % log_every == 0 or step == steps - 1:
+            right = (logits.argmax(1) == target).float()
             entry = {
                 "step": step,
                 "loss": round(float(loss.detach()), 4),
-                "batch_accuracy": round(float((logits.argmax(1) == target).float().mean()), 3),
+                "batch_accuracy": round(float(right.mean()), 3),
                 "logit_scale": round(float(scale.detach()), 2),
                 "elapsed_s": round(time.perf_counter() - started, 1),
             }
+            if other_views:
+                entry["rendered_batch_accuracy"] = round(
+                    float(right[-other_views * batch.classes :].mean()), 3
+                )
             log["steps"].append(entry)
             _logger.info("%s", entry)
     log["train_s"] = time.perf_counter() - started
@@ -287,13 +322,61 @@ def retrieval_accuracy(
     return correct / total
 
 
-def evaluate_folder(folder: Path, seed: int, views_per_caption: int) -> dict:
-    """Accuracies of the saved model in ``folder`` (loaded as ClipGuidance would load it)."""
+def rendered_set_accuracy(guidance, path: Path) -> float:
+    """Share of another renderer's images (a ``tools/render_blender_shapes.py`` file) whose own
+    caption ranks first among the 54 captions, under the first model of a ClipGuidance (which
+    resizes them to its input as it resizes any reference image)."""
+    pairs = classes()
+    text_emb = guidance.encode_text([caption(s, c) for s, c in pairs])[0]
+    rendered = load_rendered_set(path, size=_stored_size(path))
+    with torch.no_grad():
+        image_emb = guidance.encode_images(rendered.images.float())[0]
+    return float((image_emb @ text_emb.T).argmax(1).eq(rendered.labels).float().mean())
+
+
+def _stored_size(path: Path) -> int:
+    import numpy as np
+
+    with np.load(path) as data:
+        return int(data["images"].shape[1])
+
+
+def grey_shape_accuracy(guidance, *, seed: int, views_per_shape: int, res: int = 128) -> float:
+    """Share of untextured grey renders (the optimizer's views before a texture has grown:
+    albedo ``UNTEXTURED_GREY``, framed views, random backgrounds) whose shape ranks first among
+    the six "a gray <shape>" captions."""
+    generator = torch.Generator().manual_seed(seed)
+    shape_names = list(SHAPES)
+    text_emb = guidance.encode_text([caption(s, "gray") for s in shape_names])[0]
+    correct = total = 0
+    for index, shape in enumerate(shape_names):
+        images = render_caption_views(shape, "gray", views_per_shape, generator, res=res)
+        with torch.no_grad():
+            image_emb = guidance.encode_images(images)[0]
+        correct += int((image_emb @ text_emb.T).argmax(1).eq(index).sum())
+        total += len(images)
+    return correct / total
+
+
+def evaluate_folder(
+    folder: Path, seed: int, views_per_caption: int, rendered_sets: dict[str, Path] | None = None
+) -> dict:
+    """Accuracies of the saved model in ``folder`` (loaded as ClipGuidance would load it): on
+    fresh renders of our renderer, on its untextured grey views, and on each of
+    ``rendered_sets`` (name -> another renderer's file) as ``accuracy_<name>``."""
     from ..guidance import ClipGuidance, ModelSpec
 
     guidance = ClipGuidance([ModelSpec(f"local-dir:{folder}", None)], offline=True)
     eight = tuple(c for c in COLOURS if c != "gray")
+    rendered = {
+        f"accuracy_{name}": rendered_set_accuracy(guidance, path)
+        for name, path in (rendered_sets or {}).items()
+    }
     return {
+        **rendered,
+        "accuracy_grey_shapes": grey_shape_accuracy(
+            guidance, seed=seed + 3, views_per_shape=4 * views_per_caption
+        ),
         "eval_seed": seed,
         "views_per_caption": views_per_caption,
         "accuracy_54": retrieval_accuracy(guidance, seed=seed, views_per_caption=views_per_caption),
@@ -313,19 +396,33 @@ def evaluate_folder(folder: Path, seed: int, views_per_caption: int) -> dict:
 @dataclass(frozen=True)
 class TrainingRun:
     """One shipped model's training, as ``tools/train_offline_model.py`` takes it (its options
-    have these names and defaults). ``eval_views`` fresh views per caption are evaluated after
-    training (0: none), from ``eval_seed`` (None: 1000 + ``seed``)."""
+    have these names and defaults). ``rendered``: another renderer's training set (a
+    ``tools/render_blender_shapes.py`` file; None: our renderer's images only), the source of
+    ``rendered_views_per_class`` of each class's ``views_per_class`` a step. ``eval_views``
+    fresh views per caption are evaluated after training (0: none), from ``eval_seed`` (None:
+    1000 + ``seed``), and each of ``eval_sets`` ("name=path" of another renderer's files)."""
 
     name: str
     seed: int
-    steps: int = 4000
+    steps: int = 3500
     views_per_shape: int = 400
     image_size: int = 64
     tower: str = "resnet"
-    views_per_class: int = 2
+    views_per_class: int = 3
+    rendered: str | None = None
+    rendered_views_per_class: int = 1
     threads: int = 1
     eval_views: int = 4
     eval_seed: int | None = None
+    eval_sets: tuple[str, ...] = ()
+
+    def eval_set_paths(self) -> dict[str, Path]:
+        """``eval_sets`` as name -> path."""
+        pairs = [entry.partition("=") for entry in self.eval_sets]
+        bad = [entry for entry, (_, sep, _) in zip(self.eval_sets, pairs, strict=True) if not sep]
+        if bad:
+            raise ValueError(f"eval sets are name=path, got {bad}")
+        return {name: Path(path) for name, _, path in pairs}
 
 
 def _record(run: TrainingRun, model: torch.nn.Module, log: dict, weights: Path) -> dict:
@@ -337,6 +434,9 @@ def _record(run: TrainingRun, model: torch.nn.Module, log: dict, weights: Path) 
         "views_per_shape": run.views_per_shape,
         "tower": run.tower,
         "views_per_class": run.views_per_class,
+        "rendered": Path(run.rendered).name if run.rendered else None,
+        "rendered_views_per_class": run.rendered_views_per_class if run.rendered else 0,
+        "image_size": run.image_size,
         "threads": run.threads,
         "torch": torch.__version__,
         "train_s": round(log["train_s"], 1),
@@ -362,13 +462,15 @@ def train_and_save(run: TrainingRun, out: Path) -> dict:
             image_size=run.image_size,
             tower=run.tower,
             views_per_class=run.views_per_class,
+            rendered=Path(run.rendered) if run.rendered else None,
+            rendered_views_per_class=run.rendered_views_per_class,
         )
         folder = out / run.name
         info = _record(run, model, log, save(model, config, folder))
         if run.eval_views > 0:
             started = time.perf_counter()
             eval_seed = 1000 + run.seed if run.eval_seed is None else run.eval_seed
-            info.update(evaluate_folder(folder, eval_seed, run.eval_views))
+            info.update(evaluate_folder(folder, eval_seed, run.eval_views, run.eval_set_paths()))
             info["eval_s"] = round(time.perf_counter() - started, 1)
     finally:
         torch.set_num_threads(threads)

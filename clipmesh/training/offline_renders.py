@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -47,9 +48,12 @@ from ..render.renderer import RenderMesh, render
 __all__ = [
     "MAX_OFFSET",
     "OPTIMIZER_VIEWS",
+    "RenderedSet",
     "ShadingPool",
     "composite_batch",
+    "draw_rendered",
     "jittered",
+    "load_rendered_set",
     "normalized_mesh",
     "render_caption_views",
     "render_pool",
@@ -221,6 +225,53 @@ def composite_batch(
     a = torch.stack(images_a).float()
     background = _backgrounds(len(shapes), size, generator)
     return colours[:, None, None, :] * s + background * (1.0 - a)
+
+
+@dataclass
+class RenderedSet:
+    """Another renderer's images of the vocabulary's classes, at the model's input size:
+    ``images`` [N,s,s,3] float16 sRGB in [0, 1] (as an 8-bit file reaches CLIP), ``labels``
+    [N] int64 indices into ``classes()``, ``rig`` the set-up that made them."""
+
+    images: torch.Tensor
+    labels: torch.Tensor
+    rig: str
+
+    def of_class(self, label: int) -> torch.Tensor:
+        """Indices [k] of the images of class ``label``."""
+        return torch.nonzero(self.labels == label).flatten()
+
+
+def load_rendered_set(path: Path, size: int) -> RenderedSet:
+    """Read a set written by ``tools/render_blender_shapes.py`` and resize it to ``size``
+    (antialiased bicubic, as ClipGuidance resizes a reference image)."""
+    import json
+
+    with np.load(path) as data:
+        pixels = torch.from_numpy(data["images"]).float() / 255.0
+        labels = torch.from_numpy(data["labels"]).long()
+        rig = json.loads(str(data["meta"]))["rig"]
+    if pixels.shape[1] != size:
+        pixels = resize(pixels, size).clamp(0.0, 1.0)
+    return RenderedSet(pixels.half(), labels, rig)
+
+
+def draw_rendered(
+    rendered: RenderedSet, labels: Sequence[int], generator: torch.Generator
+) -> torch.Tensor:
+    """[B,s,s,3]: a random image of each class in ``labels`` from ``rendered``, mirrored left
+    to right with probability 1/2 (every shape of the vocabulary is mirror-symmetric)."""
+    images = []
+    for label in labels:
+        choices = rendered.of_class(label)
+        if len(choices) == 0:
+            raise ValueError(f"the {rendered.rig!r} set has no image of class {label}")
+        k = choices[int(torch.randint(len(choices), (1,), generator=generator))]
+        image = rendered.images[k].float()
+        if bool(torch.rand(1, generator=generator) < 0.5):
+            image = image.flip(1)
+        images.append(image)
+    return torch.stack(images)
 
 
 def render_caption_views(
