@@ -328,17 +328,10 @@ def rendered_set_accuracy(guidance, path: Path) -> float:
     resizes them to its input as it resizes any reference image)."""
     pairs = classes()
     text_emb = guidance.encode_text([caption(s, c) for s, c in pairs])[0]
-    rendered = load_rendered_set(path, size=_stored_size(path))
+    rendered = load_rendered_set(path)
     with torch.no_grad():
         image_emb = guidance.encode_images(rendered.images.float())[0]
     return float((image_emb @ text_emb.T).argmax(1).eq(rendered.labels).float().mean())
-
-
-def _stored_size(path: Path) -> int:
-    import numpy as np
-
-    with np.load(path) as data:
-        return int(data["images"].shape[1])
 
 
 def grey_shape_accuracy(guidance, *, seed: int, views_per_shape: int, res: int = 128) -> float:

@@ -24,6 +24,7 @@ How the training data is made, and why:
 
 from __future__ import annotations
 
+import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -242,16 +243,14 @@ class RenderedSet:
         return torch.nonzero(self.labels == label).flatten()
 
 
-def load_rendered_set(path: Path, size: int) -> RenderedSet:
+def load_rendered_set(path: Path, size: int | None = None) -> RenderedSet:
     """Read a set written by ``tools/render_blender_shapes.py`` and resize it to ``size``
-    (antialiased bicubic, as ClipGuidance resizes a reference image)."""
-    import json
-
+    (antialiased bicubic, as ClipGuidance resizes a reference image; None: as stored)."""
     with np.load(path) as data:
         pixels = torch.from_numpy(data["images"]).float() / 255.0
         labels = torch.from_numpy(data["labels"]).long()
         rig = json.loads(str(data["meta"]))["rig"]
-    if pixels.shape[1] != size:
+    if size is not None and pixels.shape[1] != size:
         pixels = resize(pixels, size).clamp(0.0, 1.0)
     return RenderedSet(pixels.half(), labels, rig)
 
