@@ -218,3 +218,45 @@ def test_uv_derivatives_are_exact_on_a_screen_aligned_quad():
     rows = torch.div(frags.pixel, res, rounding_mode="floor")
     top, bottom = d[rows == rows.min(), 0].mean(), d[rows == rows.max(), 0].mean()
     assert top > bottom > 0
+
+
+def test_antialias_gradients_are_plain_autograd_bits(monkeypatch):
+    """The antialiasing's own backward for the image (``_Pixels``) gives what plain autograd
+    gives through one index_select per pixel list, to the bit: pixels at silhouette corners
+    are read by several lists, so the order of the sums is tested too."""
+    import importlib
+
+    module = importlib.import_module("clipmesh.render.antialias")
+    gen = torch.Generator().manual_seed(5)
+    verts, tris = grid_quads(3, extent=0.6)
+    clip = ortho_clip(verts.float())[None].repeat(2, 1, 1)
+    clip[..., :2] += 0.05 * torch.randn(clip[..., :2].shape, generator=gen)
+    clip[1, :, :2] *= 0.7  # a second view of another size
+    tris = torch.cat([tris, tris[:5].flip(1)])  # some back faces: more silhouettes
+    frags = rasterize_fragments(clip, tris, 24)
+    colour = torch.rand(2, 24, 24, 3, generator=gen)
+    weights = torch.randn(2, 24, 24, 3, generator=gen)
+    weights[weights.abs() < 0.3] = -0.0
+
+    def gradients() -> tuple[torch.Tensor, torch.Tensor]:
+        c, p = colour.clone().requires_grad_(), clip.clone().requires_grad_()
+        (antialias(c, frags, p, tris) * weights).sum().backward()
+        return c.grad, p.grad
+
+    ours = gradients()
+
+    class PlainPixels:
+        """The same values through plain autograd: an index_select per list, then the copy
+        (made last, so that autograd adds its gradient first, as the image's own use in
+        ``index_add`` has it)."""
+
+        @staticmethod
+        def apply(flat, *indices):
+            rows = [flat.index_select(0, index) for index in indices]
+            return (flat.clone(), *rows)
+
+    monkeypatch.setattr(module, "_Pixels", PlainPixels)
+    plain = gradients()
+    for got, want in zip(ours, plain, strict=True):
+        assert torch.equal(got, want) and torch.equal(got.signbit(), want.signbit())
+    assert (ours[0] != weights).sum() > 10  # silhouettes were blended: the check can fail

@@ -5,6 +5,7 @@ scalar bilinear sampler written from docs/RENDERING.md's texel-centre rule, and 
 area averages for the mip pyramid.
 """
 
+import importlib
 import math
 
 import numpy as np
@@ -15,6 +16,8 @@ import torch.nn.functional as F
 from clipmesh.render.texture import build_mipmaps, texture
 
 TRI = "linear-mipmap-linear"
+# The module itself (``clipmesh.render.texture`` the name is the function, re-exported).
+TEXTURE_MODULE = importlib.import_module("clipmesh.render.texture")
 
 
 def rng(seed: int) -> torch.Generator:
@@ -265,6 +268,56 @@ def test_gradcheck_trilinear(boundary):
     )
 
 
+@pytest.mark.parametrize("boundary", ["wrap", "clamp"])
+@pytest.mark.parametrize("shape", [(1, 9, 6, 4), (2, 2, 1, 3), (1, 1, 1, 2)])
+def test_border_padding_has_index_select_values_and_gradient_bits(shape, boundary):
+    # The padded texture and its gradient are those of two index_selects (whose backward
+    # is the reference: index_adds into zeros), to the bit, the sign of zeros included.
+    tex = rand(*shape, seed=22).requires_grad_()
+    h, w = shape[1:3]
+    rows = TEXTURE_MODULE._border(h, boundary, tex.device)
+    cols = TEXTURE_MODULE._border(w, boundary, tex.device)
+    reference = tex.index_select(1, rows).index_select(2, cols)
+    padded = TEXTURE_MODULE._pad(tex, boundary)
+    assert torch.equal(padded, reference)
+    grad = torch.randn(reference.shape, generator=rng(23), dtype=reference.dtype)
+    grad[grad.abs() < 0.4] = -0.0
+    (want,) = torch.autograd.grad(reference, tex, grad)
+    (got,) = torch.autograd.grad(padded, tex, grad)
+    assert torch.equal(got, want) and torch.equal(got.signbit(), want.signbit())
+
+
+def test_a_shared_mip_atlas_has_slice_assignment_values_and_gradient_bits():
+    # The atlas packed once (MipAtlas) and used twice, as the renderer's layers use it,
+    # against one packed for each use by slice assignments into zeros: the same values and
+    # the same gradient to the texture, bit for bit.
+    tex = rand(1, 12, 7, 3, seed=24).requires_grad_()
+    levels = build_mipmaps(tex)
+
+    def packed_by_slices() -> torch.Tensor:
+        padded = [TEXTURE_MODULE._pad(level, "wrap") for level in levels]
+        origins, row = [(0, 0)], 0
+        for level in padded[1:]:
+            origins.append((padded[0].shape[2], row))
+            row += level.shape[1]
+        height, width = max(padded[0].shape[1], row), padded[0].shape[2] + padded[1].shape[2]
+        atlas = padded[0].new_zeros(1, height, width, 3)
+        for (x, y), level in zip(origins, padded, strict=True):
+            atlas[:, y : y + level.shape[1], x : x + level.shape[2]] = level
+        return atlas
+
+    mip = TEXTURE_MODULE.MipAtlas(levels, "wrap")
+    first, second = mip.atlas(), mip.atlas()
+    reference = [packed_by_slices(), packed_by_slices()]
+    assert torch.equal(first, reference[0]) and first.shape == (1, mip.height, mip.width, 3)
+    grads = [torch.randn(first.shape, generator=rng(25 + k), dtype=first.dtype) for k in (0, 1)]
+    (want,) = torch.autograd.grad(
+        [(r * g).sum() for r, g in zip(reference, grads, strict=True)], tex, retain_graph=True
+    )
+    (got,) = torch.autograd.grad([(first * grads[0]).sum(), (second * grads[1]).sum()], tex)
+    assert torch.equal(got, want)
+
+
 # ----------------------------------------------------------------------------- mipmaps
 
 
@@ -405,6 +458,24 @@ def test_errors():
         (dict(filter=TRI, uv_da=torch.zeros(10, 3, dtype=tex.dtype)), "uv_da must be"),
         (dict(filter=TRI, uv_da=torch.zeros(10, 4), mip=[]), "mip must be"),
         (dict(filter=TRI, uv_da=torch.zeros(10, 4), max_mip_level=-1), "max_mip_level"),
+        (
+            dict(
+                filter=TRI,
+                uv_da=torch.zeros(10, 4, dtype=tex.dtype),
+                boundary="clamp",
+                mip=TEXTURE_MODULE.MipAtlas(build_mipmaps(tex), "wrap"),
+            ),
+            "MipAtlas of tex's pyramid with this boundary",
+        ),
+        (
+            dict(
+                filter=TRI,
+                uv_da=torch.zeros(10, 4, dtype=tex.dtype),
+                max_mip_level=1,
+                mip=TEXTURE_MODULE.MipAtlas(build_mipmaps(tex), "wrap"),
+            ),
+            "needs a list of levels",
+        ),
     ]
     for kwargs, msg in cases:
         with pytest.raises(ValueError, match=msg):

@@ -85,7 +85,7 @@ def antialias(
         )
         facing = torch.sign(e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0])  # [B,F]
     flat = color.reshape(-1, color.shape[-1])
-    deltas, targets = [], []
+    blends = []  # (source, target, weight) of each direction and side's pixel pairs
     _, row, col = pixel_coordinates(frags.pixel, height, width)
     for horizontal in (True, False):
         # Only pairs with a covered pixel can straddle a silhouette: list them from the
@@ -105,31 +105,67 @@ def antialias(
         keep = torch.nonzero((p >= 0) & (tri_img[p] != tri_img[q])).squeeze(1)
         p, q = p[keep], q[keep]
         for s, o in ((p, q), (q, p)):
-            delta, target = _blend(
-                s,
-                o,
-                flat,
-                tri_img,
-                depth_img,
-                screen,
-                tris,
-                neighbours,
-                facing,
-                horizontal,
-                height,
-                width,
+            blends.append(
+                _blend(
+                    s,
+                    o,
+                    tri_img,
+                    depth_img,
+                    screen,
+                    tris,
+                    neighbours,
+                    facing,
+                    horizontal,
+                    height,
+                    width,
+                )
             )
-            deltas.append(delta)
-            targets.append(target)
-    return flat.index_add(0, torch.cat(targets), torch.cat(deltas)).view_as(color)
+    base, *rows = _Pixels.apply(
+        flat, *[i for source, target, _ in blends for i in (source, target)]
+    )
+    deltas = [
+        (rows[2 * k] - rows[2 * k + 1]) * weight[:, None] for k, (_, _, weight) in enumerate(blends)
+    ]
+    targets = torch.cat([target for _, target, _ in blends])
+    return base.index_add_(0, targets, torch.cat(deltas)).view_as(color)
 
 
-def _blend(
-    s, o, flat, tri_img, depth_img, screen, tris, neighbours, facing, horizontal, height, width
-):
-    """Blend deltas for pixel pairs (s, o) where s's triangle may have a silhouette edge
-    between the two centres. Returns (delta [n,C], pixel [n]) for every pair, the delta zero
-    for pairs without one (kept rather than compacted away: no wait on a GPU)."""
+class _Pixels(torch.autograd.Function):
+    """(a copy of ``flat`` [P,C], and its rows at each of the indices [n_k]), whose backward
+    adds the rows' gradients onto the copy's only where they were read.
+
+    The gradient is that of ``flat.index_select`` at each index with the copy used as is, bit
+    for bit: each index's rows summed in index order (as each index_select's backward sums
+    them into a zero-filled [P,C] buffer), added onto the copy's gradient in the order
+    autograd adds those buffers (the last index first), but without the buffers: one P-sized
+    fill and add each, eight an image.
+    """
+
+    @staticmethod
+    def forward(ctx, flat: torch.Tensor, *indices: torch.Tensor):
+        ctx.save_for_backward(*indices)
+        return (flat.clone(), *(flat.index_select(0, index) for index in indices))
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor, *grad_rows: torch.Tensor):
+        out = grad + 0.0  # what adding a zero-filled buffer does: -0.0 becomes +0.0
+        # Each pixel's rows meet in one slot (the position of one of its reads, whichever
+        # the copy kept), so sums [n,C] hold them in index order and zeros elsewhere; adding
+        # those zeros changes nothing. No unique(): no wait on a GPU.
+        slot_of = torch.empty(len(grad), dtype=torch.int64, device=grad.device)
+        for index, rows in reversed(list(zip(ctx.saved_tensors, grad_rows, strict=True))):
+            positions = torch.arange(len(index), device=index.device)
+            slot = slot_of.index_copy_(0, index, positions).index_select(0, index)
+            sums = rows.new_zeros(rows.shape).index_add_(0, slot, rows)
+            out.index_add_(0, index, sums)
+        return (out, *([None] * len(grad_rows)))
+
+
+def _blend(s, o, tri_img, depth_img, screen, tris, neighbours, facing, horizontal, height, width):
+    """The blends of pixel pairs (s, o) where s's triangle may have a silhouette edge between
+    the two centres: (source [n], target [n], weight [n]), the target pixel moving toward the
+    source by the weight, zero for pairs without one (kept rather than compacted away: no wait
+    on a GPU)."""
     tri = tri_img[s]
     front = (tri >= 0) & (depth_img[s] < depth_img[o])
     tri = tri.clamp_min(0)  # any triangle where s sees none: masked out by ``front``
@@ -169,4 +205,4 @@ def _blend(
     target = torch.where(near, s, o)
     source = torch.where(near, o, s)
     weight = torch.where(found, torch.where(near, 0.5 - t, t - 0.5), torch.zeros_like(t))
-    return (flat.index_select(0, source) - flat.index_select(0, target)) * weight[:, None], target
+    return source, target, weight

@@ -25,7 +25,7 @@ from .shading import (
     two_sided_normals,
 )
 from .tangents import TangentFrames, TangentGroups, mikktspace
-from .texture import build_mipmaps, texture
+from .texture import MipAtlas, build_mipmaps, texture
 
 __all__ = ["RenderMesh", "Rendered", "render", "shading_normals"]
 
@@ -155,7 +155,9 @@ class _TextureLookup:
         self.mesh, self.clip, self.tris = mesh, clip, tris
         self.boundary, self.filter = boundary, filter
         self.mipmapped = filter == "linear-mipmap-linear"
-        self.pyramids: dict[tuple[str, int], list[Tensor]] = {}
+        # Each map's pyramid, packed once for every layer's lookups (forward copies shared;
+        # each lookup's backward its own).
+        self.pyramids: dict[tuple[str, int], MipAtlas] = {}
         # The UV footprints of the last fragments looked up: every map of a layer shares them.
         self._footprint: tuple[Fragments, Tensor] | None = None
 
@@ -180,7 +182,7 @@ class _TextureLookup:
         if not self.mipmapped:
             return texture(tex, uv[chosen], filter=self.filter, boundary=self.boundary)
         if (name, index) not in self.pyramids:
-            self.pyramids[name, index] = build_mipmaps(tex)
+            self.pyramids[name, index] = MipAtlas(build_mipmaps(tex), self.boundary)
         uv_da = self._derivatives(frags)[chosen]
         return texture(
             tex,

@@ -130,24 +130,65 @@ def _batched(tex: Tensor) -> Tensor:
     return tex if tex.dim() == 4 else tex[None]
 
 
+def _border(n: int, boundary: str, device: torch.device) -> Tensor:
+    """Indices [n + 2] of a one-texel border around n texels: wrapped-around texels for wrap,
+    edge copies for clamp."""
+    inner = torch.arange(n, device=device)
+    ends = [n - 1, 0] if boundary == "wrap" else [0, n - 1]
+    return torch.cat([inner.new_tensor(ends[:1]), inner, inner.new_tensor(ends[1:])])
+
+
+def _fold_border(grad: Tensor, dim: int, n: int, boundary: str) -> Tensor:
+    """The gradient of ``index_select(dim, _border(n))``: [.., n + 2, ..] -> [.., n, ..].
+
+    The very sums of its backward (an ``index_add`` into zeros), without a zero-filled
+    buffer: each texel gets 0 + its inner copy, then its border copy (a sum of two terms, so
+    the order of the two does not change a bit). One texel (n = 1) has three copies, whose
+    sum keeps the backward's own order.
+    """
+    if n < 2:
+        zeros = grad.new_zeros((*grad.shape[:dim], n, *grad.shape[dim + 1 :]))
+        return zeros.index_add_(dim, _border(n, boundary, grad.device), grad)
+    out = grad.narrow(dim, 1, n) + 0.0  # 0 + x, as the index_add: -0.0 becomes +0.0 too
+    before, after = (n - 1, 0) if boundary == "wrap" else (0, n - 1)
+    out.narrow(dim, before, 1).add_(grad.narrow(dim, 0, 1))
+    out.narrow(dim, after, 1).add_(grad.narrow(dim, n + 1, 1))
+    return out
+
+
+class _BorderPad(torch.autograd.Function):
+    """``[B, H, W, C]`` -> ``[B, H + 2, W + 2, C]`` (``_pad``), with a backward that adds each
+    border back onto its texels in place instead of two zero-filled ``index_add``s."""
+
+    @staticmethod
+    def forward(ctx, tex: Tensor, boundary: str) -> Tensor:
+        h, w = tex.shape[1:3]
+        ctx.sizes, ctx.boundary = (h, w), boundary
+        rows, cols = _border(h, boundary, tex.device), _border(w, boundary, tex.device)
+        return tex.index_select(1, rows).index_select(2, cols)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> tuple[Tensor, None]:
+        (h, w), boundary = ctx.sizes, ctx.boundary
+        # The reverse of the forward: columns first, then rows.
+        return _fold_border(_fold_border(grad, 2, w, boundary), 1, h, boundary), None
+
+
 def _pad(tex: Tensor, boundary: str) -> Tensor:
     """``[B, H, W, C]`` with a one-texel border on every side -> ``[B, H + 2, W + 2, C]``.
 
     The border holds wrapped-around texels for wrap (so a u reduced into [0, 1] needs no second
     reduction) or edge copies for clamp (so a tap on an atlas gutter reads the edge texel, never
-    a neighbouring level). Two index_selects keep the result channels-last, which grid_sample's
-    scattered backward prefers, and their backward is one index_add each (F.pad's circular
-    mode goes through slices whose backward zero-fills a full texture per slice).
+    a neighbouring level). The result is channels-last, which grid_sample's scattered backward
+    prefers; the backward adds the borders back in place (``_BorderPad``: F.pad's circular
+    mode goes through slices whose backward zero-fills a full texture per slice, and plain
+    index_selects zero-fill one each).
     """
-    h, w = tex.shape[1:3]
-    dev = tex.device
-
-    def border(n: int) -> Tensor:
-        inner = torch.arange(n, device=dev)
-        ends = [n - 1, 0] if boundary == "wrap" else [0, n - 1]
-        return torch.cat([inner.new_tensor(ends[:1]), inner, inner.new_tensor(ends[1:])])
-
-    return tex.index_select(1, border(h)).index_select(2, border(w))
+    if not torch.is_grad_enabled() or not tex.requires_grad:
+        h, w = tex.shape[1:3]
+        rows, cols = _border(h, boundary, tex.device), _border(w, boundary, tex.device)
+        return tex.index_select(1, rows).index_select(2, cols)
+    return _BorderPad.apply(tex, boundary)
 
 
 def _grid_sample(tex: Tensor, grid: Tensor) -> Tensor:
@@ -196,24 +237,87 @@ def _lod(uv_da: Tensor, w: int, h: int, top: int) -> Tensor:
     return torch.where(lod > 0, lod, 0.0).clamp_(max=top)
 
 
-def _trilinear(levels: list[Tensor], uv: Tensor, uv_da: Tensor, boundary: str) -> Tensor:
-    """Bilinear samples of levels floor(LOD) and floor(LOD) + 1, blended linearly in LOD.
+def _pack(padded: list[Tensor], height: int, width: int) -> Tensor:
+    """The atlas [nb, height, width, C] of the padded levels: level 0 at the top left, the
+    others stacked top to bottom in a column to its right, zeros elsewhere."""
 
-    The padded levels are packed into one atlas (level 0 on the left, the others stacked in a
-    column to its right), so both taps of every sample are one grid_sample call with per-sample
-    level constants: no Python loop over samples, only a short one over levels to pack.
+    def fill(x: Tensor, rows: int, cols: int) -> Tensor:  # zeros to the right and below
+        return F.pad(x, (0, 0, 0, cols - x.shape[2], 0, rows - x.shape[1]))
+
+    left = fill(padded[0], height, padded[0].shape[2])
+    if len(padded) == 1:
+        return left
+    cols = width - padded[0].shape[2]
+    column = torch.cat([fill(p, p.shape[1], cols) for p in padded[1:]], dim=1)
+    return torch.cat([left, fill(column, height, cols)], dim=2)
+
+
+class MipAtlas:
+    """A mip pyramid (``build_mipmaps``) packed for trilinear lookups: each level with a
+    one-texel border (``_pad``), level 0 at the top left of one atlas and the others stacked in
+    a column to its right, so that both taps of every sample are one grid_sample call.
+
+    Packed once and sampled by any number of ``texture`` calls (the renderer samples each map
+    at every depth-peeled layer). Each sampling's backward is its own and does the very sums
+    of an atlas packed for it alone (``_AtlasOf``), so sharing the packing changes no bit of
+    any gradient; only the forward copies are saved.
     """
+
+    def __init__(self, levels: list[Tensor], boundary: str):
+        self.levels, self.boundary = levels, boundary
+        h, w = levels[0].shape[-3:-1]
+        sizes = [tuple(level.shape[-3:-1]) for level in levels]  # (H_l, W_l)
+        self.origins, row = [(0, 0)], 0  # (column, row) of each padded level
+        for lh, _ in sizes[1:]:
+            self.origins.append((w + 2, row))
+            row += lh + 2
+        self.height = max(h + 2, row)
+        self.width = w + 2 + (sizes[1][1] + 2 if len(sizes) > 1 else 0)
+        # Per level, the affine uv -> atlas grid map (texel (0, 0) one texel in from its block).
+        self.affine = [
+            _affine(lw, lh, ox + 1, oy + 1, self.width, self.height)
+            for (lh, lw), (ox, oy) in zip(sizes, self.origins, strict=True)
+        ]
+        with torch.no_grad():
+            padded = [_pad(_batched(level), boundary) for level in levels]
+            self.packed = _pack(padded, self.height, self.width)
+
+    def atlas(self) -> Tensor:
+        """[nb, height, width, C]: the packed atlas, differentiable in the levels."""
+        if torch.is_grad_enabled() and any(level.requires_grad for level in self.levels):
+            return _AtlasOf.apply(self.packed, self, *self.levels)
+        return self.packed
+
+
+class _AtlasOf(torch.autograd.Function):
+    """A ``MipAtlas``'s packed atlas as a function of its levels. Backward: each level's block
+    of the atlas's gradient, its border folded back onto its texels (``_fold_border``): what
+    the backward of padding each level and packing them does, sum for sum."""
+
+    @staticmethod
+    def forward(ctx, packed: Tensor, mip: MipAtlas, *levels: Tensor) -> Tensor:
+        ctx.mip = mip
+        return packed.view_as(packed)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        mip, grads = ctx.mip, []
+        for level, (ox, oy) in zip(mip.levels, mip.origins, strict=True):
+            h, w = level.shape[-3:-1]
+            block = grad[:, oy : oy + h + 2, ox : ox + w + 2]
+            # The reverse of the padding: columns first, then rows.
+            folded = _fold_border(_fold_border(block, 2, w, mip.boundary), 1, h, mip.boundary)
+            grads.append(folded if level.dim() == 4 else folded[0])
+        return (None, None, *grads)
+
+
+def _trilinear(mip: MipAtlas, uv: Tensor, uv_da: Tensor) -> Tensor:
+    """Bilinear samples of levels floor(LOD) and floor(LOD) + 1, blended linearly in LOD: both
+    taps of every sample one grid_sample call on the atlas, with per-sample level constants."""
+    levels, boundary = mip.levels, mip.boundary
     h, w, c = levels[0].shape[-3:]
     nb = uv.shape[0] if levels[0].dim() == 4 else 1
-    padded = [_pad(_batched(lv), boundary) for lv in levels]  # [nb, H_l + 2, W_l + 2, C]
-    origins, row = [(0, 0)], 0  # (column, row) of each padded level in the atlas
-    for p in padded[1:]:
-        origins.append((w + 2, row))
-        row += p.shape[1]
-    ah, aw = max(h + 2, row), w + 2 + (padded[1].shape[2] if len(padded) > 1 else 0)
-    atlas = padded[0].new_zeros(nb, ah, aw, c)
-    for (ox, oy), p in zip(origins, padded, strict=True):
-        atlas[:, oy : oy + p.shape[1], ox : ox + p.shape[2]] = p
+    atlas = mip.atlas()
 
     flat = uv.reshape(nb, 1, -1, 2)
     # Both reductions are the same for every level, thanks to the one-texel borders: wrap
@@ -228,13 +332,7 @@ def _trilinear(levels: list[Tensor], uv: Tensor, uv_da: Tensor, boundary: str) -
         lo = lo.long()
         taps = torch.stack([lo, (lo + 1).clamp_(max=len(levels) - 1)], dim=1)  # [nb, 2, M]
         blend = torch.stack([1 - frac, frac], dim=1)[:, None]  # [nb, 1, 2, M]
-        # Per level, the affine uv -> atlas grid map (texel (0, 0) one texel in from its block).
-        table = flat.new_tensor(
-            [
-                _affine(p.shape[2] - 2, p.shape[1] - 2, ox + 1, oy + 1, aw, ah)
-                for p, (ox, oy) in zip(padded, origins, strict=True)
-            ]
-        )
+        table = flat.new_tensor(mip.affine)
         k = table.index_select(0, taps.reshape(-1)).view(*taps.shape, 4)  # [nb, 2, M, 4]
     grid = torch.addcmul(k[..., 2:4], flat, k[..., 0:2])  # [nb, 2, M, 2], broadcast over taps
     s = _grid_sample(atlas, grid)  # [nb, C, 2, M]
@@ -251,7 +349,7 @@ def texture(
     uv_da: Tensor | None = None,
     filter: str = "linear",
     boundary: str = "wrap",
-    mip: list[Tensor] | None = None,
+    mip: list[Tensor] | MipAtlas | None = None,
     max_mip_level: int | None = None,
 ) -> Tensor:
     """Sample ``tex`` at ``uv``, differentiably in ``tex`` and (except for nearest) in ``uv``.
@@ -270,8 +368,9 @@ def texture(
             sampled bilinearly and blended linearly in LOD.
         boundary: ``"wrap"`` (repeat) or ``"clamp"`` (edge texels), per mip level.
         mip: a pyramid from :func:`build_mipmaps` (``mip[0]`` the base level, normally ``tex``
-            itself), to build it once and sample it many times; built here when ``None``.
-            Only used by the mipmap filter.
+            itself), to build it once and sample it many times, or a :class:`MipAtlas` of one
+            (also packed once, for this ``boundary``); built here when ``None``. Only used by
+            the mipmap filter.
         max_mip_level: highest mip level index used (0 = base only); ``None`` for all.
 
     Returns:
@@ -287,10 +386,16 @@ def texture(
         return _linear(tex, uv, boundary)
     if max_mip_level is not None and max_mip_level < 0:
         raise ValueError(f"max_mip_level must be >= 0, got {max_mip_level}")
+    if isinstance(mip, MipAtlas):
+        if mip.levels[0].shape != tex.shape or mip.boundary != boundary:
+            raise ValueError("mip must be a MipAtlas of tex's pyramid with this boundary")
+        if max_mip_level is not None:
+            raise ValueError("max_mip_level needs a list of levels, not a MipAtlas")
+        return _trilinear(mip, uv, uv_da)
     if mip is None:
         mip = build_mipmaps(tex, None if max_mip_level is None else max_mip_level + 1)
     elif len(mip) == 0 or mip[0].shape != tex.shape:
         raise ValueError("mip must be build_mipmaps(tex): a list whose first level has tex's shape")
     if max_mip_level is not None:
         mip = mip[: max_mip_level + 1]
-    return _trilinear(mip, uv, uv_da, boundary)
+    return _trilinear(MipAtlas(mip, boundary), uv, uv_da)
