@@ -38,7 +38,7 @@ from clipmesh.training.offline_clip import (
     train,
     train_and_save,
 )
-from clipmesh.training.offline_renders import draw_rendered, load_rendered_set
+from clipmesh.training.offline_renders import draw_rendered, load_rendered_set, vary_rendered
 
 MAX_BYTES = 10 * 1024 * 1024
 # Training seeds are 1 and 2 (pool renders, batches) and their evaluation seeds 1001-1004:
@@ -49,9 +49,9 @@ DATA = Path(__file__).resolve().parent / "data"
 #: Cycles renders of a rig the training never used: turntable camera, two spot lights, gradient
 #: world, checker floor, Khronos PBR Neutral or contrast looks; two per class.
 BLENDER_HELD_OUT = DATA / "blender_held_out.npz"
-#: The shipped models caption 0.62 and 0.71 of them right (models trained on our renderer
+#: The shipped models caption 0.72 and 0.75 of them right (models trained on our renderer
 #: alone: 0.10 and 0.12); the goal is 0.8 (docs/OFFLINE_MODEL.md, "Measured").
-MIN_BLENDER_ACCURACY = 0.6
+MIN_BLENDER_ACCURACY = 0.7
 
 
 @pytest.fixture(autouse=True)
@@ -189,6 +189,29 @@ def test_a_rendered_set_is_drawn_by_class_resized_and_sometimes_mirrored(tmp_pat
     assert 5 < sum(mirrored) < 35  # about half of them
 
 
+def test_a_varied_render_moves_and_changes_tone_but_keeps_its_hues():
+    # A red-orange disc on a grey background: every pixel's channel order (its hue family)
+    # survives the tone curve, contrast and saturation; the disc moves and changes tone.
+    size = 32
+    yy, xx = torch.meshgrid(torch.arange(size), torch.arange(size), indexing="ij")
+    disc = ((yy - 12.0) ** 2 + (xx - 20.0) ** 2 < 36.0).float()[..., None]
+    colour, grey = torch.tensor([0.8, 0.35, 0.1]), torch.full((3,), 0.5)
+    image = disc * colour + (1 - disc) * grey
+    images = image.expand(16, -1, -1, -1)
+    varied = vary_rendered(images, torch.Generator().manual_seed(0))
+    again = vary_rendered(images, torch.Generator().manual_seed(0))
+    assert torch.equal(varied, again)  # a generator's draw, nothing else
+    assert varied.shape == images.shape and 0 <= varied.min() and varied.max() <= 1
+    red, green, blue = varied.unbind(-1)
+    assert bool((red >= green - 1e-6).all() and (green >= blue - 1e-6).all())
+    # Each image its own view and tone: no two alike, none the original.
+    assert len({tuple(v.flatten()[::97].tolist()) for v in varied}) == 16
+    assert all((v - image).abs().max() > 0.05 for v in varied)
+    redness = (red - blue).flatten(1)
+    centre = (redness * xx.flatten()).sum(1) / redness.sum(1)  # the disc's x, in pixels
+    assert centre.std() > 0.5 and (centre - 20.0).abs().max() < 8.0
+
+
 def test_training_with_a_rendered_set_is_deterministic_and_uses_it(tmp_path):
     first = _tiny_rendered_set(tmp_path / "a.npz", seed=0)
     second = _tiny_rendered_set(tmp_path / "b.npz", seed=250)
@@ -220,6 +243,28 @@ def test_a_training_run_writes_a_loadable_model_folder(tmp_path):
     assert torch.get_num_threads() == threads and not torch.are_deterministic_algorithms_enabled()
     guidance = ClipGuidance([ModelSpec(f"local-dir:{folder}", None)], offline=True)
     assert guidance.input_sizes == [64]
+    # Training goes on from a saved model: its record is kept, its config must match.
+    more = TrainingRun(
+        "tiny-more",
+        seed=3,
+        steps=1,
+        views_per_shape=1,
+        eval_views=0,
+        init=str(folder),
+        lr=1e-4,
+        warmup=1,
+    )
+    info_more = train_and_save(more, tmp_path)
+    assert info_more["init"] == {"folder": "tiny-run", "record": info}
+    assert info_more["lr"] == 1e-4 and info_more["warmup"] == 1
+    # The start is the saved weights themselves (float16, as saved).
+    from safetensors.torch import load_file
+
+    saved = load_file(str(folder / "open_clip_model.safetensors"))
+    start, _, _ = train(seed=4, steps=0, views_per_shape=1, init=folder)
+    assert all(torch.equal(v, saved[k].float()) for k, v in start.state_dict().items())
+    with pytest.raises(ValueError, match="another config"):
+        train(seed=3, steps=1, views_per_shape=1, image_size=32, init=folder)
 
 
 @pytest.mark.parametrize("make", ["cube", "cylinder", "cone", "torus", "pyramid"])

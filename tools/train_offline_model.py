@@ -34,7 +34,7 @@ from clipmesh.training.offline_clip import VISION_TOWERS, TrainingRun, train_and
 from tools.render_blender_shapes import render_set  # noqa: E402
 
 #: Blender's training set: its rig, views of each of the 54 classes, stored size.
-BLENDER_TRAINING_SET = ("train", 48, 128)
+BLENDER_TRAINING_SET = ("train", 96, 128)
 #: The held-out sets the models are measured on (tools/render_blender_shapes.py made them).
 EVAL_SETS = (
     f"blender_held_out={ROOT / 'tests/data/blender_held_out.npz'}",
@@ -85,6 +85,21 @@ def _parser() -> argparse.ArgumentParser:
         help="of the views of each class a step, how many from the rendered set",
     )
     parser.add_argument(
+        "--no-vary-rendered",
+        dest="vary_rendered",
+        action="store_false",
+        help="draw the rendered set's images as they are (mirrored only), not varied",
+    )
+    parser.add_argument(
+        "--init",
+        default=None,
+        help="go on training from this model: a shipped model's name or a model folder",
+    )
+    parser.add_argument("--lr", type=float, default=defaults["lr"], help="peak learning rate")
+    parser.add_argument(
+        "--warmup", type=int, default=defaults["warmup"], help="steps of learning-rate warm-up"
+    )
+    parser.add_argument(
         "--threads", type=int, default=defaults["threads"], help="torch threads (results depend)"
     )
     parser.add_argument(
@@ -102,13 +117,18 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     if args.rendered == "cache":
         args.rendered = str(default_rendered_set())
     elif args.rendered == "none":
         args.rendered = None
     args.eval_sets = tuple(EVAL_SETS if args.eval_sets is None else args.eval_sets)
+    if args.init is not None and not Path(args.init).is_dir():
+        if not (MODELS_DIR / args.init).is_dir():
+            parser.error(f"--init: {args.init!r} is neither a model folder nor a shipped model")
+        args.init = str(MODELS_DIR / args.init)
     # Every TrainingRun field has its option of the same name.
     run = TrainingRun(**{f.name: getattr(args, f.name) for f in fields(TrainingRun)})
     train_and_save(run, args.out)

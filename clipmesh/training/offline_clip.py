@@ -10,8 +10,9 @@ images are made). ``tools/train_offline_model.py`` is the command line of ``trai
   shape>" first among the six shapes in that colour, so that untextured views pull the
   geometry toward the prompt's shape whatever its colour word.
 - Two renderers: with another renderer's set (``RenderedSet``, Blender's Cycles), the last
-  ``rendered_views_per_class`` of each class's views a step come from it, the others from the
-  project's renderer.
+  ``rendered_views_per_class`` of each class's views a step come from it, each draw varied in
+  view and tone (``vary_rendered``), the others from the project's renderer.
+- Training can go on from a saved model (``init``), as the shipped models' second stage does.
 - Loss: the symmetric InfoNCE of CLIP with its learnable temperature (logit scale), on batches
   holding each shape-colour class exactly once per ``views_per_class`` (so there are no false
   negatives).
@@ -155,9 +156,11 @@ def _draw_batch(
     generator: torch.Generator,
     rendered: RenderedSet | None = None,
     rendered_views_per_class: int = 0,
+    vary_rendered: bool = True,
 ) -> _Batch:
     """Every (shape, colour) class ``views_per_class`` times with a random template each (the
-    last ``rendered_views_per_class`` times from ``rendered``), and ``grey_per_shape``
+    last ``rendered_views_per_class`` times from ``rendered``, each varied by
+    ``offline_renders.vary_rendered`` if ``vary_rendered``), and ``grey_per_shape``
     untextured grey views of each shape against the six shapes in one random colour word."""
     pairs = classes()
     shape_names = list(SHAPES)
@@ -167,7 +170,8 @@ def _draw_batch(
     images = composite_batch(pool, [s for s, _ in own], colours, generator)
     if rendered_views_per_class:
         labels = list(range(len(pairs))) * rendered_views_per_class
-        images = torch.cat([images, draw_rendered(rendered, labels, generator)])
+        drawn = draw_rendered(rendered, labels, generator, vary=vary_rendered)
+        images = torch.cat([images, drawn])
     templates = torch.randint(len(TEMPLATES), (len(pairs),), generator=generator)
     texts = [caption(s, c, int(t)) for (s, c), t in zip(pairs, templates, strict=True)]
     grey_shapes = [s for s in shape_names for _ in range(grey_per_shape)]
@@ -218,16 +222,20 @@ def train(
     views_per_class: int = 1,
     rendered: Path | None = None,
     rendered_views_per_class: int = 1,
+    vary_rendered: bool = True,
+    init: Path | None = None,
     log_every: int = 50,
 ) -> tuple[torch.nn.Module, dict, dict]:
     """Train one model. Returns (model in eval mode, its open_clip config, a training log).
 
     Each step shows every (shape, colour) class ``views_per_class`` times, the last
     ``rendered_views_per_class`` of them from the other renderer's set at ``rendered`` (a
-    ``tools/render_blender_shapes.py`` file; None: our renderer's only): images are scored
+    ``tools/render_blender_shapes.py`` file; None: our renderer's only; each draw varied by
+    ``offline_renders.vary_rendered`` if ``vary_rendered``): images are scored
     against the classes' captions (image -> text) and each caption against all images, its
     own class's views sharing the target (text -> image). The learning rate warms up over
-    ``warmup`` steps, then decays on a cosine.
+    ``warmup`` steps, then decays on a cosine. ``init``: a saved model folder to go on
+    training from (its config must be this run's), instead of fresh weights from ``seed``.
     """
     config = model_config(image_size, tower)
     generator = torch.Generator().manual_seed(seed)
@@ -243,6 +251,8 @@ def train(
         )
 
     model = build_model(config, seed)
+    if init is not None:
+        _load_weights(model, config, init)
     tokenizer = _tokenizer(config)
     optimizer = _optimizer(model, lr)
     log: dict = {"steps": [], "render_s": render_s}
@@ -251,7 +261,9 @@ def train(
         scale_lr = min(1.0, (step + 1) / warmup) * 0.5 * (1 + math.cos(math.pi * step / steps))
         for group in optimizer.param_groups:
             group["lr"] = lr * scale_lr
-        batch = _draw_batch(pool, views_per_class, grey_per_shape, generator, other, other_views)
+        batch = _draw_batch(
+            pool, views_per_class, grey_per_shape, generator, other, other_views, vary_rendered
+        )
         loss, logits, target, scale = _batch_loss(model, tokenizer, config, batch, views_per_class)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -289,6 +301,17 @@ def save(model: torch.nn.Module, config: dict, folder: Path) -> Path:
     save_file(state, str(path))
     path.chmod(0o644)  # safetensors writes 0600; package data must be readable by all
     return path
+
+
+def _load_weights(model: torch.nn.Module, config: dict, folder: Path) -> None:
+    """Load a folder written by ``save`` into ``model`` (float32), its config checked first."""
+    from safetensors.torch import load_file
+
+    saved = json.loads((folder / "open_clip_config.json").read_text())
+    if saved != config:
+        raise ValueError(f"{folder} holds a model of another config than this run's")
+    state = load_file(str(folder / "open_clip_model.safetensors"))
+    model.load_state_dict({k: v.float() for k, v in state.items()})
 
 
 # --------------------------------------------------------------------------------------------
@@ -391,9 +414,12 @@ class TrainingRun:
     """One shipped model's training, as ``tools/train_offline_model.py`` takes it (its options
     have these names and defaults). ``rendered``: another renderer's training set (a
     ``tools/render_blender_shapes.py`` file; None: our renderer's images only), the source of
-    ``rendered_views_per_class`` of each class's ``views_per_class`` a step. ``eval_views``
-    fresh views per caption are evaluated after training (0: none), from ``eval_seed`` (None:
-    1000 + ``seed``), and each of ``eval_sets`` ("name=path" of another renderer's files)."""
+    ``rendered_views_per_class`` of each class's ``views_per_class`` a step, each draw varied
+    (``offline_renders.vary_rendered``) if ``vary_rendered``. ``init``: a saved
+    model folder to go on training from (None: fresh weights); ``lr`` the peak learning rate
+    after ``warmup`` steps. ``eval_views`` fresh views per caption are evaluated after
+    training (0: none), from ``eval_seed`` (None: 1000 + ``seed``), and each of ``eval_sets``
+    ("name=path" of another renderer's files)."""
 
     name: str
     seed: int
@@ -404,6 +430,10 @@ class TrainingRun:
     views_per_class: int = 3
     rendered: str | None = None
     rendered_views_per_class: int = 1
+    vary_rendered: bool = True
+    init: str | None = None
+    lr: float = 2e-3
+    warmup: int = 100
     threads: int = 1
     eval_views: int = 4
     eval_seed: int | None = None
@@ -429,6 +459,9 @@ def _record(run: TrainingRun, model: torch.nn.Module, log: dict, weights: Path) 
         "views_per_class": run.views_per_class,
         "rendered": Path(run.rendered).name if run.rendered else None,
         "rendered_views_per_class": run.rendered_views_per_class if run.rendered else 0,
+        "vary_rendered": run.vary_rendered if run.rendered else None,
+        "lr": run.lr,
+        "warmup": run.warmup,
         "image_size": run.image_size,
         "threads": run.threads,
         "torch": torch.__version__,
@@ -440,10 +473,19 @@ def _record(run: TrainingRun, model: torch.nn.Module, log: dict, weights: Path) 
     }
 
 
+def _training_record(folder: Path) -> dict | None:
+    """A saved model's ``training.json``, or None where it has none."""
+    path = folder / "training.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def train_and_save(run: TrainingRun, out: Path) -> dict:
     """Train ``run`` on ``run.threads`` torch threads with deterministic algorithms (both
     restored afterwards), save the model as ``out/<name>/`` and evaluate it there; writes and
     returns the run's record (``training.json`` in that folder)."""
+    init = Path(run.init) if run.init else None
+    # The starting model's own record, read before ``out`` may be overwritten by this run.
+    init_record = _training_record(init) if init is not None else None
     threads, deterministic = torch.get_num_threads(), torch.are_deterministic_algorithms_enabled()
     torch.set_num_threads(run.threads)
     torch.use_deterministic_algorithms(True)
@@ -457,9 +499,15 @@ def train_and_save(run: TrainingRun, out: Path) -> dict:
             views_per_class=run.views_per_class,
             rendered=Path(run.rendered) if run.rendered else None,
             rendered_views_per_class=run.rendered_views_per_class,
+            vary_rendered=run.vary_rendered,
+            init=init,
+            lr=run.lr,
+            warmup=run.warmup,
         )
         folder = out / run.name
         info = _record(run, model, log, save(model, config, folder))
+        if init is not None:
+            info["init"] = {"folder": init.name, "record": init_record}
         if run.eval_views > 0:
             started = time.perf_counter()
             eval_seed = 1000 + run.seed if run.eval_seed is None else run.eval_seed

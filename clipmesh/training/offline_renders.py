@@ -20,6 +20,10 @@ How the training data is made, and why:
   evaluation pose is inside what the models know (as it is for a real CLIP). All with image
   offsets up to 0.25, cosine-sampled lights and ``random_backgrounds`` (made at 4x the input
   size and downsampled, as the optimizer's 512^2 backgrounds reach CLIP).
+- Another renderer's images (``RenderedSet``: Blender's Cycles) are few per class, so each
+  draw is varied as a photograph or another set-up varies it (``vary_rendered``): mirrored,
+  rolled, zoomed and shifted, and its tone curve, contrast and saturation changed, the hue
+  never (the colour words are hues and lightnesses).
 """
 
 from __future__ import annotations
@@ -59,6 +63,7 @@ __all__ = [
     "render_caption_views",
     "render_pool",
     "resize",
+    "vary_rendered",
 ]
 
 #: The optimizer's views that a quarter of the training views copy: the paper's reference
@@ -76,6 +81,18 @@ BACKGROUND_SUPERSAMPLE = 4
 COLOUR_JITTER = 0.06
 # Views rendered at once into the pool, each chunk with its own stretch of the primitive.
 POOL_CHUNK = 24
+#: How a drawn image of another renderer's set is varied (``vary_rendered``), each uniform in
+#: its range per image: camera roll (degrees), zoom (image scale), shift (NDC, each axis),
+#: the tone curve's gamma (its log2 within +-RENDERED_LOG2_GAMMA: 0.78 to 1.27), contrast
+#: about the image's mean, and saturation about each pixel's luma.
+RENDERED_ROLL_DEG = 12.0
+RENDERED_ZOOM = (0.85, 1.2)
+RENDERED_SHIFT = 0.1
+RENDERED_LOG2_GAMMA = 0.35
+RENDERED_CONTRAST = (0.75, 1.3)
+RENDERED_SATURATION = (0.75, 1.3)
+# Rec. 709 luma weights (sRGB primaries).
+LUMA = (0.2126, 0.7152, 0.0722)
 
 
 def normalized_mesh(mesh: TriangleMesh, scale: Sequence[float] = (1.0, 1.0, 1.0)) -> RenderMesh:
@@ -256,10 +273,14 @@ def load_rendered_set(path: Path, size: int | None = None) -> RenderedSet:
 
 
 def draw_rendered(
-    rendered: RenderedSet, labels: Sequence[int], generator: torch.Generator
+    rendered: RenderedSet,
+    labels: Sequence[int],
+    generator: torch.Generator,
+    vary: bool = False,
 ) -> torch.Tensor:
     """[B,s,s,3]: a random image of each class in ``labels`` from ``rendered``, mirrored left
-    to right with probability 1/2 (every shape of the vocabulary is mirror-symmetric)."""
+    to right with probability 1/2 (every shape of the vocabulary is mirror-symmetric), then
+    with ``vary`` each varied by ``vary_rendered``."""
     images = []
     for label in labels:
         choices = rendered.of_class(label)
@@ -270,7 +291,42 @@ def draw_rendered(
         if bool(torch.rand(1, generator=generator) < 0.5):
             image = image.flip(1)
         images.append(image)
-    return torch.stack(images)
+    drawn = torch.stack(images)
+    return vary_rendered(drawn, generator) if vary else drawn
+
+
+def _uniform(n: int, low: float, high: float, generator: torch.Generator) -> torch.Tensor:
+    return low + (high - low) * torch.rand(n, generator=generator)
+
+
+def vary_rendered(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """[B,s,s,3] sRGB images in [0, 1] -> the same, each with its own random view and tone
+    (the ``RENDERED_*`` ranges): rolled about the image centre, zoomed and shifted (bilinear,
+    edges extended: the backgrounds are smooth there), then the tone curve (x^gamma), the
+    contrast about the image's mean and the saturation about each pixel's luma, clamped to
+    [0, 1]. Hue is kept: a red stays red however bright."""
+    n = len(images)
+    roll = torch.deg2rad(_uniform(n, -RENDERED_ROLL_DEG, RENDERED_ROLL_DEG, generator))
+    zoom = _uniform(n, *RENDERED_ZOOM, generator)
+    shift = _uniform(2 * n, -RENDERED_SHIFT, RENDERED_SHIFT, generator).view(n, 2)
+    cos, sin = torch.cos(roll) / zoom, torch.sin(roll) / zoom
+    # Output pixel -> where it samples the input (normalized coordinates, y down).
+    theta = torch.stack(
+        [torch.stack([cos, -sin, shift[:, 0]], 1), torch.stack([sin, cos, shift[:, 1]], 1)], 1
+    )
+    x = images.permute(0, 3, 1, 2)
+    grid = F.affine_grid(theta, list(x.shape), align_corners=False)
+    x = F.grid_sample(x, grid, mode="bilinear", padding_mode="border", align_corners=False)
+    x = x.permute(0, 2, 3, 1).clamp(0.0, 1.0)
+    gamma = torch.exp2(_uniform(n, -RENDERED_LOG2_GAMMA, RENDERED_LOG2_GAMMA, generator))
+    contrast = _uniform(n, *RENDERED_CONTRAST, generator)
+    saturation = _uniform(n, *RENDERED_SATURATION, generator)
+    x = x.pow(gamma[:, None, None, None])
+    mean = x.mean(dim=(1, 2, 3), keepdim=True)
+    x = mean + contrast[:, None, None, None] * (x - mean)
+    luma = (x * torch.tensor(LUMA)).sum(-1, keepdim=True)
+    x = luma + saturation[:, None, None, None] * (x - luma)
+    return x.clamp(0.0, 1.0)
 
 
 def render_caption_views(
