@@ -48,7 +48,7 @@ def _check(result: dict, n: int) -> None:
         assert 0 <= result[key] <= n
         assert result[key] == sum(row[key] for row in result["prompts"])
     assert result["caption_right"] <= result["colour_right"]
-    assert result["seconds"] > 0 and result["threads"] == 2
+    assert result["seconds"] > 0 and result["threads"] == 1
     pairs = zip(result["prompts"], quality.PROMPTS[:n], strict=True)
     for seed, (row, (shape, colour)) in enumerate(pairs):
         assert row["prompt"] == caption(shape, colour) and row["seed"] == seed

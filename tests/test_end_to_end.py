@@ -3,7 +3,7 @@
 From the paper's template sphere, ``generate`` runs with the shipped ``offline-shapes`` model
 guiding, for a few shape-and-colour prompts, with the end-to-end settings of
 ``clipmesh.eval.judges`` (``END_TO_END_SETTINGS``: a small draft preset sized for the shipped
-models, its reasons in that module's doc), two torch threads and deterministic algorithms, in
+models, its reasons in that module's doc), one torch thread and deterministic algorithms, in
 two fresh processes at once (``end_to_end_runs``).
 Two independent judges of that module then look at the results:
 
@@ -14,7 +14,7 @@ Two independent judges of that module then look at the results:
   the vocabulary, after normalising position and scale, at the best turn about the vertical
   axis.
 
-Both must pick the prompt's own answer for most prompts. About 13 CPU minutes: seven on two
+Both must pick the prompt's own answer for most prompts. About 9 CPU minutes: five on two
 idle cores.
 ``python -m clipmesh.bench quality`` runs the same generation and judges on twelve other
 prompts and counts.
@@ -57,7 +57,7 @@ def results():
     return dict(zip(PROMPTS, end_to_end_runs(list(PROMPTS), processes=2), strict=True))
 
 
-@pytest.mark.slow(seconds=800)  # builds `results`: seven runs of 110 CPU seconds
+@pytest.mark.slow(seconds=560)  # builds `results`: seven runs of 80 CPU seconds
 def test_the_evaluating_model_ranks_the_prompt_first(results):
     judge = CaptionJudge()
     picked = {prompt: judge.pick(scene, obj) for prompt, (scene, obj) in results.items()}

@@ -451,12 +451,14 @@ def test_iteration_benchmark_reports_its_ratio():
     from clipmesh.bench import iteration
 
     register_tiny_config()
-    report = iteration.run("draft", iterations=4, model=TINY_MODEL_NAME, device="cpu", repeats=1)
+    report = iteration.run("draft", iterations=4, model=TINY_MODEL_NAME, device="cpu")
     assert {"preset", "device", "iteration_ms", "clip_ms", "overhead_ratio"} <= report.keys()
-    # Both times are rounded to 0.1 ms, and the tiny model's step takes a few ms.
-    expected = report["iteration_ms"] / report["clip_ms"]
-    assert report["overhead_ratio"] == pytest.approx(expected, rel=0.1)
     assert report["iteration_ms"] > 0 and report["clip_ms"] > 0
+    # One ratio per steady iteration (the first is the warm-up), each over the CLIP step timed
+    # after it; the reported ratio is their median.
+    ratios = report["overhead_ratios"]
+    assert len(ratios) == 3 and all(r > 0 for r in ratios)
+    assert report["overhead_ratio"] == pytest.approx(sorted(ratios)[1], abs=1e-3)
 
 
 def test_stray_vertices_far_from_the_faces_neither_frame_nor_break_the_run(guidance):

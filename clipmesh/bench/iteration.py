@@ -2,10 +2,11 @@
 
 Everything beyond the CLIP image encoder's forward and backward (rendering, augmentation
 sampling, the Laplacian, Adam, clamping) is overhead; ``overhead_ratio`` is iteration time over
-CLIP time, measured in the same run. The CLIP model has random weights: only time matters.
-So has the diffusion prior with ``prior="random"``: one of the published prior's shape (or
-``prior_network``'s) for the CLIP model's embeddings, so that a run with the prior term is
-timed with no weights to fetch.
+CLIP time, measured in the same run: CLIP's step is timed between the optimizer's
+iterations, so that each ratio compares two times of the same few seconds. The CLIP model has
+random weights: only time matters. So has the diffusion prior with ``prior="random"``: one of
+the published prior's shape (or ``prior_network``'s) for the CLIP model's embeddings, so that
+a run with the prior term is timed with no weights to fetch.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import dataclasses
 import itertools
 import statistics
 import tempfile
+import time
 
 import torch
 
@@ -21,7 +23,7 @@ from ..guidance import ClipGuidance, DiffusionPrior, ModelSpec, PriorConfig, Pri
 from ..optim.config import preset
 from ..optim.loop import generate, pick_device
 from ..scene import Scene, template_sphere
-from .timing import median_seconds, peak_memory_mb, reset_peak_memory
+from .timing import peak_memory_mb, reset_peak_memory, synchronize, timed_seconds
 
 
 def run(
@@ -29,13 +31,15 @@ def run(
     iterations: int = 6,
     model: str = "ViT-B-32",
     device: str = "auto",
-    repeats: int = 3,
+    repeats: int = 1,
     deterministic: bool = True,
     overrides: dict | None = None,
     prior: str | None = None,
     prior_network: PriorConfig | None = None,
 ) -> dict:
-    """Time ``iterations`` iterations of the preset (the first is warm-up); returns JSON.
+    """Time ``iterations`` iterations of the preset (the first is warm-up) and, after each,
+    ``repeats`` of CLIP's steps; returns JSON. ``overhead_ratio`` is the median of each
+    iteration's time over the CLIP steps timed right after it.
 
     ``overrides``: Config fields set over the preset's (the device check's dry run shrinks the
     batch and the resolutions with them). ``prior``: None times the run without the prior
@@ -56,7 +60,28 @@ def run(
         deterministic=deterministic,
         **{**(overrides or {}), "prior_checkpoint": checkpoint},
     )
-    stamps: list[float] = []
+    size = guidance.input_sizes[0]
+    images = torch.rand(config.batch, size, size, 3, device=dev, requires_grad=True)
+
+    def clip_step() -> None:
+        guidance.loss(images, ["a red chair"]).backward()
+
+    # CLIP's step is timed between iterations, in the progress callback, so that each pair
+    # of times comes from the same few seconds of the machine: a VM whose speed wanders by
+    # 20 % between the start and the end of a benchmark leaves their ratio as it is.
+    marks: list[tuple[float, float]] = []  # (an iteration's end, its callback's end)
+    clip_times: list[float] = []
+
+    def between_iterations(progress) -> None:
+        synchronize(dev)
+        end = time.perf_counter()
+        if marks:  # the first iteration is the warm-up, its callback CLIP's
+            clip_times.extend(timed_seconds(clip_step, repeats, device=dev))
+        else:
+            clip_step()
+        synchronize(dev)
+        marks.append((end, time.perf_counter()))
+
     reset_peak_memory(dev)
     with tempfile.TemporaryDirectory(prefix="clipmesh-bench-prior-") as cache:
         targets = None
@@ -67,20 +92,20 @@ def run(
             config,
             guidance=guidance,
             prior=targets,
-            on_progress=lambda progress: stamps.append(progress.elapsed_s),
+            on_progress=between_iterations,
         )
-    # The first interval holds the warm-up; the rest are steady iterations.
-    per_iteration = statistics.median(b - a for a, b in itertools.pairwise(stamps[1:]))
-
-    size = guidance.input_sizes[0]
-    images = torch.rand(config.batch, size, size, 3, device=dev, requires_grad=True)
-
-    peak = peak_memory_mb(dev)  # of the optimizer's run alone
-
-    def clip_step() -> None:
-        guidance.loss(images, ["a red chair"]).backward()
-
-    clip_s = median_seconds(clip_step, repeats, device=dev)
+    peak = peak_memory_mb(dev)
+    # Each steady iteration runs from the end of one callback to the start of the next.
+    iteration_times = [end - start for (_, start), (end, _) in itertools.pairwise(marks)]
+    if not iteration_times:
+        raise ValueError(f"the benchmark needs at least 2 iterations, got {iterations}")
+    per_iteration = statistics.median(iteration_times)
+    clip_s = statistics.median(clip_times)
+    # Each iteration over the CLIP steps timed right after it.
+    ratios = [
+        t / statistics.median(clip_times[i * repeats : (i + 1) * repeats])
+        for i, t in enumerate(iteration_times)
+    ]
     result = {
         "benchmark": "iteration",
         "preset": preset_name,
@@ -94,7 +119,8 @@ def run(
         "prior": prior,
         "iteration_ms": round(1e3 * per_iteration, 1),
         "clip_ms": round(1e3 * clip_s, 1),
-        "overhead_ratio": round(per_iteration / clip_s, 3),
+        "overhead_ratio": round(statistics.median(ratios), 3),
+        "overhead_ratios": [round(r, 3) for r in ratios],
         "clip_share": round(clip_s / per_iteration, 3),
     }
     if peak is not None:

@@ -4,7 +4,7 @@ The end-to-end test's generation and both of its judges (``clipmesh.eval.judges`
 END_TO_END_SETTINGS, ``CaptionJudge`` with ``offline-shapes-eval``, ``shape_distances``) over
 PROMPTS, twelve shape-and-colour captions fixed here: every shape of the vocabulary twice (the
 first six are one of each), in varied colours, none of them one of the end-to-end test's.
-Prompt ``i`` runs with seed ``i``, under ``end_to_end_mode`` (two torch threads, deterministic
+Prompt ``i`` runs with seed ``i``, under ``end_to_end_mode`` (one torch thread, deterministic
 algorithms, both restored after): the figures are the same from one run to the next on one
 machine and torch version.
 

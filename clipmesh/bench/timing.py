@@ -22,6 +22,21 @@ def synchronize(device: torch.device | str | None) -> None:
         torch.mps.synchronize()
 
 
+def timed_seconds(
+    fn: Callable[[], object], repeats: int, device: torch.device | str | None = None
+) -> list[float]:
+    """Wall times of ``repeats`` (at least one) calls of ``fn()`` in seconds, each timed to
+    the end of its work on ``device``."""
+    synchronize(device)
+    samples = []
+    for _ in range(max(1, repeats)):
+        start = time.perf_counter()
+        fn()
+        synchronize(device)
+        samples.append(time.perf_counter() - start)
+    return samples
+
+
 def median_seconds(
     fn: Callable[[], object],
     repeats: int,
@@ -32,14 +47,7 @@ def median_seconds(
     each timed to the end of its work on ``device``."""
     for _ in range(warmup):
         fn()
-    synchronize(device)
-    samples = []
-    for _ in range(max(1, repeats)):
-        start = time.perf_counter()
-        fn()
-        synchronize(device)
-        samples.append(time.perf_counter() - start)
-    return statistics.median(samples)
+    return statistics.median(timed_seconds(fn, repeats, device))
 
 
 def peak_memory_mb(device: torch.device | str) -> float | None:

@@ -27,10 +27,11 @@ keep those larger steps smooth, and grey views all along for the shape.
 The sphere's vertices and texture are optimized, not its normal map: at this rate on a
 64-texel map the normal map turns into shading noise within a few hundred iterations
 (tangent-plane normals), which the guide accepts and the judge reads as holes. Run under
-``end_to_end_mode`` (two torch threads; the optimizer's deterministic algorithms are on by
-default) a run is the same from one time to the next; about 110 seconds a prompt on the 2-core
-CPU. The second thread gains nothing at these sizes (178 ms an iteration on one thread, 182 on
-two): ``end_to_end_runs`` runs several prompts at once in processes of their own instead.
+``end_to_end_mode`` (one torch thread; the optimizer's deterministic algorithms are on by
+default) a run is the same from one time to the next; about 80 seconds a prompt on the 2-core
+CPU. A second thread gains nothing at these sizes (135 ms an iteration on one thread, 148 on
+two, at twice the CPU time): ``end_to_end_runs`` runs several prompts at once in processes of
+their own instead, one a core.
 """
 
 from __future__ import annotations
@@ -94,8 +95,8 @@ TURNS_DEG = np.arange(0.0, 90.0, 10.0)  # about the vertical axis; the shapes re
 
 
 @contextlib.contextmanager
-def end_to_end_mode(threads: int = 2) -> Iterator[None]:
-    """Two torch threads inside, restored as they were after: with the optimizer's default
+def end_to_end_mode(threads: int = 1) -> Iterator[None]:
+    """``threads`` torch threads inside, restored as they were after: with the optimizer's default
     deterministic algorithms (``Config.deterministic``), a run is then the same from one time
     to the next on every machine of one kind. Results differ between thread counts (float
     sums split differently), so the count is part of what the figures were measured with."""
@@ -145,14 +146,14 @@ def _run_in_mode(prompt: str, seed: int, threads: int):
         return end_to_end_run(prompt, seed)
 
 
-def end_to_end_runs(prompts: Sequence[str], processes: int = 2, threads: int = 2) -> list:
+def end_to_end_runs(prompts: Sequence[str], processes: int = 2, threads: int = 1) -> list:
     """``end_to_end_run(prompts[i], seed=i)`` under ``end_to_end_mode(threads)`` for every
     prompt, in order: [(scene, ObjectResult)], the same results as one at a time in this
     process. ``processes`` fresh (spawned) processes share the runs. Several
-    multi-threaded processes share cores well only where OpenMP's idle threads sleep instead
-    of spinning, so the processes start with ``OMP_WAIT_POLICY=PASSIVE`` (two runs of two
-    threads at once took 173 ms an iteration each with it, 1444 ms without, on 2 cores); the
-    policy changes no result."""
+    multi-threaded processes (``threads`` above one) share cores well only where OpenMP's idle
+    threads sleep instead of spinning, so the processes start with ``OMP_WAIT_POLICY=PASSIVE``
+    (two runs of two threads at once took 173 ms an iteration each with it, 1444 ms without,
+    on 2 cores); the policy changes no result."""
     context = multiprocessing.get_context("spawn")
     # The processes start inside the block and take the environment as it is then.
     policy = os.environ.get("OMP_WAIT_POLICY")
