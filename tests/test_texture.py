@@ -287,6 +287,35 @@ def test_border_padding_has_index_select_values_and_gradient_bits(shape, boundar
     assert torch.equal(got, want) and torch.equal(got.signbit(), want.signbit())
 
 
+@pytest.mark.parametrize("n", [1, 2, 5])
+def test_border_indices_wrap_around_or_repeat_the_edge(n):
+    # Border position i (0 .. n + 1) reads texel i - 1, wrapped modulo n or clamped to the edge.
+    positions = np.arange(n + 2) - 1
+    wrap = TEXTURE_MODULE._border(n, "wrap", torch.device("cpu"))
+    clamp = TEXTURE_MODULE._border(n, "clamp", torch.device("cpu"))
+    assert wrap.tolist() == (positions % n).tolist()
+    assert clamp.tolist() == np.clip(positions, 0, n - 1).tolist()
+
+
+def test_a_border_first_made_in_inference_mode_serves_a_differentiable_lookup():
+    # The border indices are kept from one call to the next; ones first asked for inside
+    # inference mode must still be indices that autograd can save for a backward (plain
+    # index_selects save them).
+    TEXTURE_MODULE._border.cache_clear()
+    tex = rand(1, 5, 3, 2, seed=25)
+    with torch.inference_mode():
+        TEXTURE_MODULE._pad(tex, "wrap")
+    trained = tex.clone().requires_grad_()
+    rows = TEXTURE_MODULE._border(5, "wrap", trained.device)
+    cols = TEXTURE_MODULE._border(3, "wrap", trained.device)
+    trained.index_select(1, rows).index_select(2, cols).sum().backward()
+    # A texel is read (1 + its row's border copies) x (1 + its column's) times: twice for an
+    # edge row or column, four times at a corner.
+    row_reads = torch.tensor([2.0, 1, 1, 1, 2], dtype=tex.dtype)
+    col_reads = torch.tensor([2.0, 1, 2], dtype=tex.dtype)
+    assert torch.equal(trained.grad[0, ..., 0], row_reads[:, None] * col_reads[None, :])
+
+
 def test_a_shared_mip_atlas_has_slice_assignment_values_and_gradient_bits():
     # The atlas packed once (MipAtlas) and used twice, as the renderer's layers use it,
     # against one packed for each use by slice assignments into zeros: the same values and

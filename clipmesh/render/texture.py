@@ -15,6 +15,8 @@ gather (``grid_sample``'s nearest mode rounds half to even and has a slow backwa
 
 from __future__ import annotations
 
+import functools
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
@@ -130,12 +132,18 @@ def _batched(tex: Tensor) -> Tensor:
     return tex if tex.dim() == 4 else tex[None]
 
 
+@functools.lru_cache(maxsize=256)
 def _border(n: int, boundary: str, device: torch.device) -> Tensor:
     """Indices [n + 2] of a one-texel border around n texels: wrapped-around texels for wrap,
-    edge copies for clamp."""
-    inner = torch.arange(n, device=device)
-    ends = [n - 1, 0] if boundary == "wrap" else [0, n - 1]
-    return torch.cat([inner.new_tensor(ends[:1]), inner, inner.new_tensor(ends[1:])])
+    edge copies for clamp.
+
+    Made once per size, boundary and device (a render asks for them level by level, map by
+    map, a few dozen times); callers only read them. Made outside any inference mode, so that
+    the same tensor can index where autograd saves it.
+    """
+    with torch.inference_mode(False):
+        ends = [n - 1, 0] if boundary == "wrap" else [0, n - 1]
+        return torch.tensor([ends[0], *range(n), ends[1]], dtype=torch.long, device=device)
 
 
 def _fold_border(grad: Tensor, dim: int, n: int, boundary: str) -> Tensor:
