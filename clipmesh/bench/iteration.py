@@ -48,6 +48,8 @@ def run(
     timed iterations; a published prior's name or a checkpoint file as
     ``Config.prior_checkpoint``.
     """
+    if iterations < 2:  # the first is the warm-up
+        raise ValueError(f"the benchmark needs at least 2 iterations, got {iterations}")
     dev = pick_device(device)
     guidance = ClipGuidance([ModelSpec(model, None)], device=dev)
     checkpoint = None if prior in (None, "random") else prior
@@ -97,8 +99,6 @@ def run(
     peak = peak_memory_mb(dev)
     # Each steady iteration runs from the end of one callback to the start of the next.
     iteration_times = [end - start for (_, start), (end, _) in itertools.pairwise(marks)]
-    if not iteration_times:
-        raise ValueError(f"the benchmark needs at least 2 iterations, got {iterations}")
     per_iteration = statistics.median(iteration_times)
     clip_s = statistics.median(clip_times)
     # Each iteration over the CLIP steps timed right after it.
