@@ -1,5 +1,6 @@
 """The optimizer end to end with a tiny CLIP made in-process (random weights, no download)."""
 
+import contextlib
 import itertools
 import logging
 import math
@@ -125,6 +126,39 @@ def test_same_seed_same_result_and_another_seed_differs(guidance):
     assert runs[0].losses == runs[1].losses
     assert np.array_equal(runs[0].objects[0].vertices, runs[1].objects[0].vertices)
     assert runs[0].losses != runs[2].losses
+
+
+def test_the_nan_fill_of_new_tensors_is_off_for_a_run_and_changes_no_bit(guidance, monkeypatch):
+    # A deterministic run leaves torch's NaN fill of every new tensor off and restores it.
+    # No kernel of a run reads memory it has not written, so the same run with the fill on
+    # gives the same bits (a read of unwritten memory would read NaN there).
+    during = []
+
+    def note(progress) -> None:
+        during.append(torch.utils.deterministic.fill_uninitialized_memory)
+
+    def run():
+        return generate(
+            Scene([small_sphere()], "a chair"), small_config(), guidance=guidance, on_progress=note
+        )
+
+    fast = run()
+    assert during and not any(during)
+    assert torch.utils.deterministic.fill_uninitialized_memory
+    deterministic = loop_module._deterministic
+
+    @contextlib.contextmanager
+    def filling(enabled, device):
+        with deterministic(enabled, device):
+            torch.utils.deterministic.fill_uninitialized_memory = True
+            yield
+
+    monkeypatch.setattr(loop_module, "_deterministic", filling)
+    filled = run()
+    assert all(during[len(during) // 2 :])
+    assert fast.losses == filled.losses
+    for field in ("control_vertices", "albedo", "normal_map"):
+        assert np.array_equal(getattr(fast.objects[0], field), getattr(filled.objects[0], field))
 
 
 @pytest.mark.parametrize("device", device_params())

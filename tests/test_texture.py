@@ -316,29 +316,35 @@ def test_a_border_first_made_in_inference_mode_serves_a_differentiable_lookup():
     assert torch.equal(trained.grad[0, ..., 0], row_reads[:, None] * col_reads[None, :])
 
 
-def test_a_shared_mip_atlas_has_slice_assignment_values_and_gradient_bits():
+@pytest.mark.parametrize(
+    ("shape", "boundary"),
+    [((1, 12, 7, 3), "wrap"), ((2, 5, 9, 2), "clamp"), ((1, 1, 6, 3), "wrap")],
+)
+def test_a_shared_mip_atlas_has_slice_assignment_values_and_gradient_bits(shape, boundary):
     # The atlas packed once (MipAtlas) and used twice, as the renderer's layers use it,
     # against one packed for each use by slice assignments into zeros: the same values and
-    # the same gradient to the texture, bit for bit.
-    tex = rand(1, 12, 7, 3, seed=24).requires_grad_()
+    # the same gradient to the texture, bit for bit; per-batch textures and levels one texel
+    # high included.
+    nb, c = shape[0], shape[-1]
+    tex = rand(*shape, seed=24).requires_grad_()
     levels = build_mipmaps(tex)
 
     def packed_by_slices() -> torch.Tensor:
-        padded = [TEXTURE_MODULE._pad(level, "wrap") for level in levels]
+        padded = [TEXTURE_MODULE._pad(level, boundary) for level in levels]
         origins, row = [(0, 0)], 0
         for level in padded[1:]:
             origins.append((padded[0].shape[2], row))
             row += level.shape[1]
         height, width = max(padded[0].shape[1], row), padded[0].shape[2] + padded[1].shape[2]
-        atlas = padded[0].new_zeros(1, height, width, 3)
+        atlas = padded[0].new_zeros(nb, height, width, c)
         for (x, y), level in zip(origins, padded, strict=True):
             atlas[:, y : y + level.shape[1], x : x + level.shape[2]] = level
         return atlas
 
-    mip = TEXTURE_MODULE.MipAtlas(levels, "wrap")
+    mip = TEXTURE_MODULE.MipAtlas(levels, boundary)
     first, second = mip.atlas(), mip.atlas()
     reference = [packed_by_slices(), packed_by_slices()]
-    assert torch.equal(first, reference[0]) and first.shape == (1, mip.height, mip.width, 3)
+    assert torch.equal(first, reference[0]) and first.shape == (nb, mip.height, mip.width, c)
     grads = [torch.randn(first.shape, generator=rng(25 + k), dtype=first.dtype) for k in (0, 1)]
     (want,) = torch.autograd.grad(
         [(r * g).sum() for r, g in zip(reference, grads, strict=True)], tex, retain_graph=True

@@ -206,7 +206,13 @@ def _deterministic(enabled: bool, device: torch.device) -> Iterator[None]:
     another order each run, and the optimization amplifies the rounding). On CUDA the backward
     passes of ``grid_sample`` (texture lookups) and of antialiased bicubic ``interpolate``
     (downsampling) have no deterministic kernels and raise in that mode, and MPS has no such
-    mode: there it is left off (README: Reproducibility)."""
+    mode: there it is left off (README: Reproducibility).
+
+    The mode's other half, filling every new tensor with NaN
+    (``torch.utils.deterministic.fill_uninitialized_memory``), is off for the run: it only
+    makes a read of uninitialized memory reproducible, no kernel of a run makes one (a seeded
+    run gives the same bits with or without it), and it costs about 2,000 fills an iteration
+    (docs/BENCHMARKS.md)."""
     if not enabled or device.type != "cpu":
         if enabled:
             log.info("runs on %s are not bit-reproducible (README: Reproducibility)", device)
@@ -214,11 +220,14 @@ def _deterministic(enabled: bool, device: torch.device) -> Iterator[None]:
         return
     before = torch.are_deterministic_algorithms_enabled()
     warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    fill = torch.utils.deterministic.fill_uninitialized_memory
     torch.use_deterministic_algorithms(True)
+    torch.utils.deterministic.fill_uninitialized_memory = False
     try:
         yield
     finally:
         torch.use_deterministic_algorithms(before, warn_only=warn_only)
+        torch.utils.deterministic.fill_uninitialized_memory = fill
 
 
 def _generate(

@@ -8,6 +8,7 @@ channels-last ``[B,H,W,C]`` floats, row 0 at the top (docs/RENDERING.md); everyt
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 
@@ -90,14 +91,22 @@ def _cubic_upsampling(cells: torch.Tensor, size: int, columns: int) -> torch.Ten
     return torch.where(index < cells_f, weights, torch.zeros_like(weights))
 
 
+@functools.lru_cache(maxsize=8)
+def _reference_blur_table(device: torch.device) -> torch.Tensor:
+    """[len(REFERENCE_BLURS), T] the reference's blurs' taps, the shorter kernels centred in
+    zeros. Made once per device (callers only read it), outside any inference mode."""
+    with torch.inference_mode(False):
+        table = torch.zeros(len(REFERENCE_BLURS), _REFERENCE_TAPS, dtype=torch.float32)
+        for i, (taps, sigma) in enumerate(REFERENCE_BLURS):
+            start = (_REFERENCE_TAPS - taps) // 2
+            table[i, start : start + taps] = gaussian_kernel(taps, sigma)
+        return table.to(device)
+
+
 def _reference_blur_taps(blur: torch.Tensor) -> torch.Tensor:
     """[k,T] taps of each view's blur (an index into ``REFERENCE_BLURS`` [k]), the shorter
     kernels centred in zeros, so one convolution serves all views."""
-    table = torch.zeros(len(REFERENCE_BLURS), _REFERENCE_TAPS, dtype=torch.float32)
-    for i, (taps, sigma) in enumerate(REFERENCE_BLURS):
-        start = (_REFERENCE_TAPS - taps) // 2
-        table[i, start : start + taps] = gaussian_kernel(taps, sigma)
-    return table.to(blur.device)[blur]
+    return _reference_blur_table(blur.device)[blur]
 
 
 def _blur_axis(x: torch.Tensor, taps: torch.Tensor, dim: int) -> torch.Tensor:

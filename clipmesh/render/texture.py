@@ -245,25 +245,61 @@ def _lod(uv_da: Tensor, w: int, h: int, top: int) -> Tensor:
     return torch.where(lod > 0, lod, 0.0).clamp_(max=top)
 
 
-def _pack(padded: list[Tensor], height: int, width: int) -> Tensor:
-    """The atlas [nb, height, width, C] of the padded levels: level 0 at the top left, the
-    others stacked top to bottom in a column to its right, zeros elsewhere."""
+def _origins(sizes: list[tuple[int, int]]) -> tuple[list[tuple[int, int]], int, int]:
+    """(column, row) of each level's padded block, and the atlas's height and width: level 0
+    at the top left, the others stacked top to bottom in a column to its right."""
+    h, w = sizes[0]
+    origins, row = [(0, 0)], 0
+    for lh, _ in sizes[1:]:
+        origins.append((w + 2, row))
+        row += lh + 2
+    width = w + 2 + (sizes[1][1] + 2 if len(sizes) > 1 else 0)
+    return origins, max(h + 2, row), width
 
-    def fill(x: Tensor, rows: int, cols: int) -> Tensor:  # zeros to the right and below
-        return F.pad(x, (0, 0, 0, cols - x.shape[2], 0, rows - x.shape[1]))
 
-    left = fill(padded[0], height, padded[0].shape[2])
-    if len(padded) == 1:
-        return left
-    cols = width - padded[0].shape[2]
-    column = torch.cat([fill(p, p.shape[1], cols) for p in padded[1:]], dim=1)
-    return torch.cat([left, fill(column, height, cols)], dim=2)
+@functools.lru_cache(maxsize=32)
+def _pack_index(
+    sizes: tuple[tuple[int, int], ...], boundary: str, device: torch.device, batch: int
+) -> Tensor:
+    """[batch * height * width] int64: for each texel of ``batch`` atlases of levels of
+    ``sizes`` [(H_l, W_l)], the texel it copies among the batch's levels' texels, numbered
+    item by item, level after level, row-major, each item's levels followed by one texel
+    that reads as zero (the atlas's unused corners).
+
+    Made once per pyramid shape, boundary and device, outside any inference mode (as
+    ``_border``'s indices)."""
+    origins, height, width = _origins(list(sizes))
+    texels = sum(h * w for h, w in sizes)
+    with torch.inference_mode(False):
+        index = torch.full((height, width), texels, dtype=torch.long)
+        offset = 0
+        for (h, w), (ox, oy) in zip(sizes, origins, strict=True):
+            rows = _border(h, boundary, torch.device("cpu"))[:, None]
+            cols = _border(w, boundary, torch.device("cpu"))[None, :]
+            index[oy : oy + h + 2, ox : ox + w + 2] = offset + rows * w + cols
+            offset += h * w
+        items = torch.arange(batch)[:, None] * (texels + 1)
+        return (index.reshape(1, -1) + items).reshape(-1).to(device)
+
+
+def _pack(levels: list[Tensor], boundary: str) -> Tensor:
+    """The atlas [nb, height, width, C] of the levels (``_origins``): each level with its
+    one-texel border (the values of ``_pad``) in its block, zeros elsewhere. One gather from
+    the levels' texels."""
+    first = _batched(levels[0])
+    nb, c = first.shape[0], first.shape[-1]
+    sizes = tuple(tuple(level.shape[-3:-1]) for level in levels)
+    _, height, width = _origins(list(sizes))
+    texels = [_batched(level).reshape(nb, -1, c) for level in levels]
+    flat = torch.cat([*texels, first.new_zeros(nb, 1, c)], dim=1).reshape(-1, c)
+    index = _pack_index(sizes, boundary, first.device, nb)
+    return flat.index_select(0, index).view(nb, height, width, c)
 
 
 class MipAtlas:
     """A mip pyramid (``build_mipmaps``) packed for trilinear lookups: each level with a
-    one-texel border (``_pad``), level 0 at the top left of one atlas and the others stacked in
-    a column to its right, so that both taps of every sample are one grid_sample call.
+    one-texel border (``_pad``'s), level 0 at the top left of one atlas and the others stacked
+    in a column to its right, so that both taps of every sample are one grid_sample call.
 
     Packed once and sampled by any number of ``texture`` calls (the renderer samples each map
     at every depth-peeled layer). Each sampling's backward is its own and does the very sums
@@ -273,22 +309,15 @@ class MipAtlas:
 
     def __init__(self, levels: list[Tensor], boundary: str):
         self.levels, self.boundary = levels, boundary
-        h, w = levels[0].shape[-3:-1]
         sizes = [tuple(level.shape[-3:-1]) for level in levels]  # (H_l, W_l)
-        self.origins, row = [(0, 0)], 0  # (column, row) of each padded level
-        for lh, _ in sizes[1:]:
-            self.origins.append((w + 2, row))
-            row += lh + 2
-        self.height = max(h + 2, row)
-        self.width = w + 2 + (sizes[1][1] + 2 if len(sizes) > 1 else 0)
+        self.origins, self.height, self.width = _origins(sizes)
         # Per level, the affine uv -> atlas grid map (texel (0, 0) one texel in from its block).
         self.affine = [
             _affine(lw, lh, ox + 1, oy + 1, self.width, self.height)
             for (lh, lw), (ox, oy) in zip(sizes, self.origins, strict=True)
         ]
         with torch.no_grad():
-            padded = [_pad(_batched(level), boundary) for level in levels]
-            self.packed = _pack(padded, self.height, self.width)
+            self.packed = _pack(levels, boundary)
 
     def atlas(self) -> Tensor:
         """[nb, height, width, C]: the packed atlas, differentiable in the levels."""
