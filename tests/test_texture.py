@@ -323,11 +323,11 @@ def test_a_border_first_made_in_inference_mode_serves_a_differentiable_lookup():
 def test_a_shared_mip_atlas_has_slice_assignment_values_and_gradient_bits(shape, boundary):
     # The atlas packed once (MipAtlas) and used twice, as the renderer's layers use it,
     # against one packed for each use by slice assignments into zeros: the same values and
-    # the same gradient to the texture, bit for bit; per-batch textures and levels one texel
-    # high included.
+    # the same gradient to the texture, bit for bit (the signs of its zeros included);
+    # per-batch textures and levels one texel high included.
     nb, c = shape[0], shape[-1]
-    tex = rand(*shape, seed=24).requires_grad_()
-    levels = build_mipmaps(tex)
+    # Each level its own leaf, so that each one's gradient is the atlas's alone.
+    levels = [level.requires_grad_() for level in build_mipmaps(rand(*shape, seed=24))]
 
     def packed_by_slices() -> torch.Tensor:
         padded = [TEXTURE_MODULE._pad(level, boundary) for level in levels]
@@ -346,11 +346,14 @@ def test_a_shared_mip_atlas_has_slice_assignment_values_and_gradient_bits(shape,
     reference = [packed_by_slices(), packed_by_slices()]
     assert torch.equal(first, reference[0]) and first.shape == (nb, mip.height, mip.width, c)
     grads = [torch.randn(first.shape, generator=rng(25 + k), dtype=first.dtype) for k in (0, 1)]
-    (want,) = torch.autograd.grad(
-        [(r * g).sum() for r, g in zip(reference, grads, strict=True)], tex, retain_graph=True
+    for grad in grads:  # negative zeros too: a sum of two of them is -0.0, 0.0 + them 0.0
+        grad.masked_fill_(grad.abs() < 0.5, -0.0)
+    want = torch.autograd.grad(
+        [(r * g).sum() for r, g in zip(reference, grads, strict=True)], levels, retain_graph=True
     )
-    (got,) = torch.autograd.grad([(first * grads[0]).sum(), (second * grads[1]).sum()], tex)
-    assert torch.equal(got, want)
+    got = torch.autograd.grad([(first * grads[0]).sum(), (second * grads[1]).sum()], levels)
+    for a, b in zip(got, want, strict=True):  # bit for bit: torch.equal holds -0.0 == 0.0
+        assert torch.equal(a.contiguous().view(torch.int64), b.contiguous().view(torch.int64))
 
 
 # ----------------------------------------------------------------------------- mipmaps

@@ -283,15 +283,17 @@ def _test_block(
     """
     dx = torch.arange(block_w, device=p.device, dtype=p.dtype)
     dy = torch.arange(block_h, device=p.device, dtype=p.dtype)[:, None]
-    col = p[:, 12, None, None] + dx  # [P,1,bw]
-    row = p[:, 13, None, None] + dy  # [P,bh,1]
-    inside = (dx < p[:, 14, None, None]) & (dy < p[:, 15, None, None])  # [P,bh,bw]
-    owns = p[:, 16].long()
+    per_pair = p.t()[:, :, None, None]  # [17,P,1,1]: each setup column broadcast over a block
+    col = per_pair[12] + dx  # [P,1,bw]
+    row = per_pair[13] + dy  # [P,bh,1]
+    inside = (dx < per_pair[14]) & (dy < per_pair[15])  # [P,bh,bw]
+    edge = torch.arange(3, device=p.device)[:, None, None, None]
+    owns = ((per_pair[16].long() >> edge) & 1).bool()  # [3,P,1,1]: edge k owns its centres
     for k in range(3):
         # Written out the same way for every triangle: shared edges round identically.
-        e = p[:, 3 * k, None, None] * col + p[:, 3 * k + 1, None, None] * row
-        e = e + p[:, 3 * k + 2, None, None]
-        inside &= (e > 0) | ((e == 0) & ((owns >> k) & 1).bool()[:, None, None])
+        e = per_pair[3 * k] * col + per_pair[3 * k + 1] * row
+        e = e + per_pair[3 * k + 2]
+        inside &= (e > 0) | ((e == 0) & owns[k])
     which, y, x = torch.nonzero(inside, as_tuple=True)
     q = p[which]
     px, py = q[:, 12] + x.to(p.dtype), q[:, 13] + y.to(p.dtype)

@@ -16,6 +16,7 @@ gather (``grid_sample``'s nearest mode rounds half to even and has a slow backwa
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -326,10 +327,77 @@ class MipAtlas:
         return self.packed
 
 
+@dataclass(frozen=True)
+class _ColumnFold:
+    """The flat indices of ``_column_folds``, for one pyramid shape, batch and channel count.
+
+    ``columns`` sends each element of the column's gradient (batch x its rows x its columns
+    x channels, row-major) to its level's padded row and folded column, among ``slots`` a
+    batch item; ``rows`` sends those on to their level's texel, the border rows folded, among
+    ``texels`` an item; level l's texels start at ``offsets[l - 1]``. The column's unused
+    corners go to the last slot, and on to the last texel.
+    """
+
+    columns: Tensor
+    rows: Tensor
+    offsets: list[int]
+    slots: int
+    texels: int
+
+
+@functools.lru_cache(maxsize=32)
+def _column_folds(
+    sizes: tuple[tuple[int, int], ...],
+    boundary: str,
+    device: torch.device,
+    batch: int,
+    channels: int,
+) -> _ColumnFold:
+    """The backward of padding levels 1.. of a pyramid of ``sizes`` [(H_l, W_l)] and stacking
+    them in the atlas's column (``_origins``), as two flat ``index_add``s.
+
+    Each ``index_add`` adds in source order: a texel's border copy after its own (two terms,
+    in either order the same bits), a one-texel axis's three copies in ``_fold_border``'s
+    order. Made once per pyramid shape, outside any inference mode (as ``_border``).
+    """
+    origins, height, width = _origins(list(sizes))
+    left = origins[1][0]
+    slots, texels, slot_of, offsets = 0, 0, [], []
+    for h, w in sizes[1:]:
+        slot_of.append(slots)
+        offsets.append(texels)
+        slots += (h + 2) * w
+        texels += h * w
+    with torch.inference_mode(False):
+        columns = torch.full((height, width - left), slots, dtype=torch.long)
+        rows = torch.full((slots + 1,), texels, dtype=torch.long)
+        blocks = zip(sizes[1:], origins[1:], slot_of, offsets, strict=True)
+        for (h, w), (_, oy), slot, offset in blocks:
+            src_rows = _border(h, boundary, torch.device("cpu"))[:, None]  # [h + 2, 1]
+            src_cols = _border(w, boundary, torch.device("cpu"))[None, :]  # [1, w + 2]
+            padded_rows = torch.arange(h + 2)[:, None]
+            columns[oy : oy + h + 2, : w + 2] = slot + padded_rows * w + src_cols
+            rows[slot : slot + (h + 2) * w] = (offset + src_rows * w + torch.arange(w)).reshape(-1)
+        item = torch.arange(batch)[:, None]
+
+        def per_element(index: Tensor, targets: int) -> Tensor:
+            # Element (b, i, c) of the source goes to element (b, index[i], c) of the target.
+            flat = (index[None, :] + item * targets)[..., None] * channels
+            return (flat + torch.arange(channels)).reshape(-1).to(device)
+
+        return _ColumnFold(
+            per_element(columns.reshape(-1), slots + 1), per_element(rows, texels + 1),
+            offsets, slots + 1, texels + 1,
+        )  # fmt: skip
+
+
 class _AtlasOf(torch.autograd.Function):
     """A ``MipAtlas``'s packed atlas as a function of its levels. Backward: each level's block
-    of the atlas's gradient, its border folded back onto its texels (``_fold_border``): what
-    the backward of padding each level and packing them does, sum for sum."""
+    of the atlas's gradient, its border folded back onto its texels: what the backward of
+    padding each level and packing them does, sum for sum. Level 0 by ``_fold_border``
+    (slices of the largest block); the column of the smaller levels all at once by two flat
+    ``index_add``s (``_column_folds``), where ``_fold_border`` would take a dozen operations
+    a level."""
 
     @staticmethod
     def forward(ctx, packed: Tensor, mip: MipAtlas, *levels: Tensor) -> Tensor:
@@ -338,13 +406,24 @@ class _AtlasOf(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad: Tensor):
-        mip, grads = ctx.mip, []
-        for level, (ox, oy) in zip(mip.levels, mip.origins, strict=True):
-            h, w = level.shape[-3:-1]
-            block = grad[:, oy : oy + h + 2, ox : ox + w + 2]
-            # The reverse of the padding: columns first, then rows.
-            folded = _fold_border(_fold_border(block, 2, w, mip.boundary), 1, h, mip.boundary)
-            grads.append(folded if level.dim() == 4 else folded[0])
+        mip, levels = ctx.mip, ctx.mip.levels
+        h, w = levels[0].shape[-3:-1]
+        block = grad[:, : h + 2, : w + 2]
+        # The reverse of the padding: columns first, then rows.
+        folded = _fold_border(_fold_border(block, 2, w, mip.boundary), 1, h, mip.boundary)
+        grads = [folded if levels[0].dim() == 4 else folded[0]]
+        if len(levels) > 1:
+            nb, c = grad.shape[0], grad.shape[-1]
+            sizes = tuple(tuple(level.shape[-3:-1]) for level in levels)
+            fold = _column_folds(sizes, mip.boundary, grad.device, nb, c)
+            source = grad[:, :, mip.origins[1][0] :].reshape(-1)
+            by_row = source.new_zeros(nb * fold.slots * c).index_add_(0, fold.columns, source)
+            texel = source.new_zeros(nb * fold.texels * c).index_add_(0, fold.rows, by_row)
+            texel = texel.view(nb, fold.texels, c)
+            for level, offset in zip(levels[1:], fold.offsets, strict=True):
+                lh, lw = level.shape[-3:-1]
+                g = texel[:, offset : offset + lh * lw].view(nb, lh, lw, c)
+                grads.append(g if level.dim() == 4 else g[0])
         return (None, None, *grads)
 
 
