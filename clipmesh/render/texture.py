@@ -310,12 +310,12 @@ class MipAtlas:
 
     def __init__(self, levels: list[Tensor], boundary: str):
         self.levels, self.boundary = levels, boundary
-        sizes = [tuple(level.shape[-3:-1]) for level in levels]  # (H_l, W_l)
-        self.origins, self.height, self.width = _origins(sizes)
+        self.sizes = tuple(tuple(level.shape[-3:-1]) for level in levels)  # (H_l, W_l)
+        self.origins, self.height, self.width = _origins(list(self.sizes))
         # Per level, the affine uv -> atlas grid map (texel (0, 0) one texel in from its block).
         self.affine = [
             _affine(lw, lh, ox + 1, oy + 1, self.width, self.height)
-            for (lh, lw), (ox, oy) in zip(sizes, self.origins, strict=True)
+            for (lh, lw), (ox, oy) in zip(self.sizes, self.origins, strict=True)
         ]
         with torch.no_grad():
             self.packed = _pack(levels, boundary)
@@ -414,8 +414,7 @@ class _AtlasOf(torch.autograd.Function):
         grads = [folded if levels[0].dim() == 4 else folded[0]]
         if len(levels) > 1:
             nb, c = grad.shape[0], grad.shape[-1]
-            sizes = tuple(tuple(level.shape[-3:-1]) for level in levels)
-            fold = _column_folds(sizes, mip.boundary, grad.device, nb, c)
+            fold = _column_folds(mip.sizes, mip.boundary, grad.device, nb, c)
             source = grad[:, :, mip.origins[1][0] :].reshape(-1)
             by_row = source.new_zeros(nb * fold.slots * c).index_add_(0, fold.columns, source)
             texel = source.new_zeros(nb * fold.texels * c).index_add_(0, fold.rows, by_row)
