@@ -33,6 +33,7 @@ from clipmesh.guidance.shipped import (
 from clipmesh.render.renderer import UNTEXTURED_GREY
 from clipmesh.training.offline_clip import (
     TrainingRun,
+    _same_colour,
     rendered_set_accuracy,
     retrieval_accuracy,
     train,
@@ -49,8 +50,9 @@ DATA = Path(__file__).resolve().parent / "data"
 #: Cycles renders of a rig the training never used: turntable camera, two spot lights, gradient
 #: world, checker floor, Khronos PBR Neutral or contrast looks; two per class.
 BLENDER_HELD_OUT = DATA / "blender_held_out.npz"
-#: The shipped models caption 0.72 and 0.75 of them right (models trained on our renderer
-#: alone: 0.10 and 0.12); the goal is 0.8 (docs/OFFLINE_MODEL.md, "Measured").
+#: The shipped models caption 0.72 (offline-shapes) and 0.80 (offline-shapes-eval) of them
+#: right (models trained on our renderer alone: 0.10 and 0.12); the goal is 0.8 for both
+#: (docs/OFFLINE_MODEL.md, "Measured").
 MIN_BLENDER_ACCURACY = 0.7
 
 
@@ -220,6 +222,7 @@ def test_training_with_a_rendered_set_is_deterministic_and_uses_it(tmp_path):
         kwargs = dict(steps=2, views_per_shape=2, warmup=1, log_every=1, views_per_class=2)
         runs = [train(seed=5, rendered=first, **kwargs) for _ in range(2)]
         other = train(seed=5, rendered=second, **kwargs)
+        shaped = train(seed=5, rendered=first, class_shape_weight=0.5, **kwargs)
     finally:
         torch.use_deterministic_algorithms(False)
     (a, _, log_a), (b, _, _) = runs
@@ -227,8 +230,29 @@ def test_training_with_a_rendered_set_is_deterministic_and_uses_it(tmp_path):
     assert "rendered_batch_accuracy" in log_a["steps"][0]
     # The images of the set reach the model: another set trains other weights.
     assert _digest(other[0]) != _digest(a)
+    assert _digest(shaped[0]) != _digest(a)  # the class views' shape loss reaches the model
     with pytest.raises(ValueError, match="rendered_views_per_class"):
         train(seed=5, rendered=first, rendered_views_per_class=2, **kwargs)
+
+
+def test_the_class_views_shape_loss_ranks_the_six_shapes_of_the_views_own_colour():
+    """Each view's row keeps exactly the captions of its own colour, one per shape, with
+    their logits; its cross-entropy is then a six-way one over those shapes."""
+    pairs = classes()
+    generator = torch.Generator().manual_seed(0)
+    logits = torch.randn(3 * len(pairs), len(pairs), generator=generator)
+    target = torch.arange(len(pairs)).repeat(3)[torch.randperm(3 * len(pairs), generator=generator)]
+    kept = _same_colour(logits, target)
+    for row, label in enumerate(target.tolist()):
+        columns = torch.isfinite(kept[row]).nonzero().squeeze(1).tolist()
+        assert {pairs[c][1] for c in columns} == {pairs[label][1]}
+        assert sorted(pairs[c][0] for c in columns) == sorted({s for s, _ in pairs})
+        assert torch.equal(kept[row, columns], logits[row, columns])
+        six = torch.nn.functional.cross_entropy(
+            logits[row, columns], torch.tensor(columns.index(label))
+        )
+        full = torch.nn.functional.cross_entropy(kept[row], torch.tensor(label))
+        assert torch.allclose(full, six)
 
 
 def test_a_training_run_writes_a_loadable_model_folder(tmp_path):

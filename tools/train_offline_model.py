@@ -100,6 +100,12 @@ def _parser() -> argparse.ArgumentParser:
         "--warmup", type=int, default=defaults["warmup"], help="steps of learning-rate warm-up"
     )
     parser.add_argument(
+        "--class-shape-weight",
+        type=float,
+        default=defaults["class_shape_weight"],
+        help="weight of the shape-only loss on the coloured class views (0: grey views only)",
+    )
+    parser.add_argument(
         "--threads", type=int, default=defaults["threads"], help="torch threads (results depend)"
     )
     parser.add_argument(

@@ -12,10 +12,12 @@ images are made). ``tools/train_offline_model.py`` is the command line of ``trai
 - Two renderers: with another renderer's set (``RenderedSet``, Blender's Cycles), the last
   ``rendered_views_per_class`` of each class's views a step come from it, each draw varied in
   view and tone (``vary_rendered``), the others from the project's renderer.
-- Training can go on from a saved model (``init``), as the shipped models' second stage does.
+- Training can go on from a saved model (``init``), as the shipped models' later stages do.
 - Loss: the symmetric InfoNCE of CLIP with its learnable temperature (logit scale), on batches
   holding each shape-colour class exactly once per ``views_per_class`` (so there are no false
-  negatives).
+  negatives); optionally (``class_shape_weight``) the same shape-only ranking for the coloured
+  views too, among the six shapes' captions in each view's own colour, which weighs the
+  within-colour mistakes (a cone taken for a pyramid) more than the InfoNCE alone does.
 - Everything is seeded, and ``train_and_save`` runs single-threaded with torch's deterministic
   algorithms by default: the same arguments give the same weights, bit for bit.
 """
@@ -189,11 +191,17 @@ def _draw_batch(
 
 
 def _batch_loss(
-    model: torch.nn.Module, tokenizer, config: dict, batch: _Batch, views_per_class: int
+    model: torch.nn.Module,
+    tokenizer,
+    config: dict,
+    batch: _Batch,
+    views_per_class: int,
+    class_shape_weight: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """(loss, class logits [m, n], their targets [m], logit scale) of one batch: the symmetric
     InfoNCE over the class views (image -> caption, and caption -> its class's views) plus
-    the shape-only loss on the grey views."""
+    the shape-only loss on the grey views and, at ``class_shape_weight``, on the class views
+    (each against the batch's captions of its own colour: one per shape)."""
     n, m = batch.classes, batch.class_views
     image_emb = F.normalize(model.encode_image(_normalize(batch.images, config)))
     text_emb = F.normalize(model.encode_text(tokenizer(batch.texts)))
@@ -206,7 +214,20 @@ def _batch_loss(
     shape_names = list(SHAPES)
     shape_target = torch.tensor([shape_names.index(s) for s in batch.grey_shapes])
     shape_loss = F.cross_entropy(shape_logits, shape_target)
-    return clip_loss + SHAPE_LOSS_WEIGHT * shape_loss, logits, target, scale
+    loss = clip_loss + SHAPE_LOSS_WEIGHT * shape_loss
+    if class_shape_weight:
+        loss = loss + class_shape_weight * F.cross_entropy(_same_colour(logits, target), target)
+    return loss, logits, target, scale
+
+
+def _same_colour(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Class logits [m, n] (columns in ``classes()``'s order) with every caption of another
+    colour than the view's own class (``target`` [m]) at -inf: what is left ranks the six
+    shapes in the view's colour."""
+    colour_names = list(COLOURS)
+    colour = torch.tensor([colour_names.index(c) for _, c in classes()])
+    same = colour[None, :] == colour[target][:, None]
+    return logits.masked_fill(~same, float("-inf"))
 
 
 def train(
@@ -224,6 +245,7 @@ def train(
     rendered_views_per_class: int = 1,
     vary_rendered: bool = True,
     init: Path | None = None,
+    class_shape_weight: float = 0.0,
     log_every: int = 50,
 ) -> tuple[torch.nn.Module, dict, dict]:
     """Train one model. Returns (model in eval mode, its open_clip config, a training log).
@@ -236,6 +258,7 @@ def train(
     own class's views sharing the target (text -> image). The learning rate warms up over
     ``warmup`` steps, then decays on a cosine. ``init``: a saved model folder to go on
     training from (its config must be this run's), instead of fresh weights from ``seed``.
+    ``class_shape_weight``: the weight of the shape-only loss on the class views (0: none).
     """
     config = model_config(image_size, tower)
     generator = torch.Generator().manual_seed(seed)
@@ -264,7 +287,9 @@ def train(
         batch = _draw_batch(
             pool, views_per_class, grey_per_shape, generator, other, other_views, vary_rendered
         )
-        loss, logits, target, scale = _batch_loss(model, tokenizer, config, batch, views_per_class)
+        loss, logits, target, scale = _batch_loss(
+            model, tokenizer, config, batch, views_per_class, class_shape_weight
+        )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -419,7 +444,8 @@ class TrainingRun:
     model folder to go on training from (None: fresh weights); ``lr`` the peak learning rate
     after ``warmup`` steps. ``eval_views`` fresh views per caption are evaluated after
     training (0: none), from ``eval_seed`` (None: 1000 + ``seed``), and each of ``eval_sets``
-    ("name=path" of another renderer's files)."""
+    ("name=path" of another renderer's files). ``class_shape_weight``: the shape-only loss on
+    the class views, against the CLIP loss (0: only the grey views have one)."""
 
     name: str
     seed: int
@@ -434,6 +460,7 @@ class TrainingRun:
     init: str | None = None
     lr: float = 2e-3
     warmup: int = 100
+    class_shape_weight: float = 0.0
     threads: int = 1
     eval_views: int = 4
     eval_seed: int | None = None
@@ -462,6 +489,7 @@ def _record(run: TrainingRun, model: torch.nn.Module, log: dict, weights: Path) 
         "vary_rendered": run.vary_rendered if run.rendered else None,
         "lr": run.lr,
         "warmup": run.warmup,
+        "class_shape_weight": run.class_shape_weight,
         "image_size": run.image_size,
         "threads": run.threads,
         "torch": torch.__version__,
@@ -503,6 +531,7 @@ def train_and_save(run: TrainingRun, out: Path) -> dict:
             init=init,
             lr=run.lr,
             warmup=run.warmup,
+            class_shape_weight=run.class_shape_weight,
         )
         folder = out / run.name
         info = _record(run, model, log, save(model, config, folder))
