@@ -152,16 +152,20 @@ def srgb_from_linear(linear: np.ndarray) -> np.ndarray:
 
 
 def shrink_image(image: np.ndarray, max_side: int = MAX_IMAGE_SIDE) -> np.ndarray:
-    """[H,W,C] -> [h,w,C] with the longer side at most ``max_side``, by area averaging (each
-    output pixel the mean of the input area it covers, so nothing aliases); unchanged if it
-    already fits."""
+    """[H,W,C] -> [h,w,C] float32 with the longer side at most ``max_side``, by area averaging
+    (each output pixel the mean of the input area it covers, so nothing aliases; at whole
+    factors, such as a power-of-two map halved, the mean of whole blocks); unchanged if it
+    already fits. Reference images and the maps the worker streams are shrunk by it."""
     height, width = image.shape[:2]
     scale = max_side / max(height, width)
     if scale >= 1:
         return image
-    rows = _area_weights(height, max(1, round(height * scale)))
-    cols = _area_weights(width, max(1, round(width * scale)))
+    out_height, out_width = max(1, round(height * scale)), max(1, round(width * scale))
     image = image.astype(np.float32, copy=False)
+    if height % out_height == 0 and width % out_width == 0:
+        blocks = image.reshape(out_height, height // out_height, out_width, width // out_width, -1)
+        return blocks.mean(axis=(1, 3))
+    rows, cols = _area_weights(height, out_height), _area_weights(width, out_width)
     return np.einsum("hH,HWc,wW->hwc", rows, image, cols, optimize=True)
 
 

@@ -483,36 +483,23 @@ def test_score_ranks_image_targets_beside_the_captions(image_run, models, capsys
 def _primitive_shapes(root, references):
     """Finished-shape folders whose meshes ARE the primitives in their colours, each with
     ``references[i]`` as its reference image (as ``run --images`` writes them)."""
-    import torch
-
-    from clipmesh.guidance.shipped import COLOURS, SHAPES
+    from clipmesh.eval.judges import primitive_result
     from clipmesh.io.export import write_objects
-    from clipmesh.optim.loop import ObjectResult
-    from clipmesh.render.tangents import vertex_normals
-    from clipmesh.scene import plain_color
 
     for i, (shape, colour) in enumerate(PRIMITIVES):
         folder = root / f"{i:03d}-{colour}_{shape}" / "0"
         folder.mkdir(parents=True)
-        mesh = SHAPES[shape]()
-        rgba = np.array([*COLOURS[colour], 1.0])
-        albedo, uvs, uv_faces = plain_color(rgba, len(mesh.faces), None, None)
-        normals = vertex_normals(torch.as_tensor(mesh.vertices), torch.as_tensor(mesh.faces))
-        flat = np.tile([0.5, 0.5, 1.0], (4, 4, 1))
-        result = ObjectResult(
-            shape, mesh.vertices, normals.numpy(), mesh.faces, uvs, uv_faces, mesh.vertices,
-            albedo, flat,
-        )  # fmt: skip
+        _, result = primitive_result(shape, colour)
         write_objects(folder, [result])
         write_png(folder / REFERENCE_FILE, references[i])
-        low, high = mesh.vertices.min(0), mesh.vertices.max(0)
+        low, high = result.vertices.min(0), result.vertices.max(0)
         centre = (low + high) / 2
         marker = {
             "caption": "",
             "row": None,
             "objects": [shape],
             "centre": centre.tolist(),
-            "radius": float(np.linalg.norm(mesh.vertices - centre, axis=1).max()),
+            "radius": float(np.linalg.norm(result.vertices - centre, axis=1).max()),
             "config": {"clip_models": [["offline-shapes", None]]},
             "reference": {"file": REFERENCE_FILE},
         }
@@ -539,6 +526,27 @@ def test_the_primitives_themselves_rank_their_own_images_first(tmp_path):
     assert shuffled["rows"][0]["image_r_precision"][JUDGE_MODEL] < 0.5
     table = format_tables(own)
     assert "4 reference images" in table and "100.0" in table
+
+
+def test_the_caption_judge_sees_a_result_at_its_models_own_input_size(models):
+    """A judge's scores are its model's similarities to renders made at the model's input
+    size (the tiny model's 32 px), not to renders made larger and resized."""
+    import torch
+
+    from clipmesh.eval.judges import CaptionJudge, held_out_renders, primitive_result
+
+    judge = CaptionJudge(models[0], candidates=CAPTIONS)
+    assert judge.guidance.input_sizes == [32]
+    scene, result = primitive_result("cube", "red")
+    scores = judge.scores(scene, result)
+
+    def similarities(res: int) -> np.ndarray:
+        with torch.no_grad():
+            images = judge.guidance.encode_images(held_out_renders(scene, result, res))[0]
+        return (images @ judge._text.T).mean(0).numpy()
+
+    np.testing.assert_allclose(scores, similarities(32), rtol=0, atol=1e-6)
+    assert np.abs(scores - similarities(64)).max() > 1e-4  # the size matters: this can fail
 
 
 def test_ablation_tables_show_image_columns_only_where_there_are_images():

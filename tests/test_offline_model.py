@@ -35,6 +35,7 @@ from clipmesh.training.offline_clip import (
     TrainingRun,
     _same_colour,
     rendered_set_accuracy,
+    resized_pool_positions,
     retrieval_accuracy,
     train,
     train_and_save,
@@ -214,6 +215,27 @@ def test_a_varied_render_moves_and_changes_tone_but_keeps_its_hues():
     assert centre.std() > 0.5 and (centre - 20.0).abs().max() < 8.0
 
 
+def test_pool_positions_resample_to_a_new_grid_keeping_the_pooled_token():
+    generator = torch.Generator().manual_seed(0)
+    positions = torch.randn(1 + 2 * 2, 8, generator=generator)
+    assert torch.equal(resized_pool_positions(positions, 2), positions)
+    bigger = resized_pool_positions(positions, 3)
+    assert bigger.shape == (1 + 3 * 3, 8) and torch.equal(bigger[0], positions[0])
+    # Interpolation weights sum to one: a constant grid stays that constant.
+    constant = torch.cat([positions[:1], torch.full((4, 8), 0.7)])
+    assert torch.allclose(resized_pool_positions(constant, 3)[1:], torch.full((9, 8), 0.7))
+
+    # Mirroring the grid and resampling is resampling and mirroring.
+    def mirrored(p: torch.Tensor, side: int) -> torch.Tensor:
+        cells = p[1:].view(side, side, -1).flip(1).reshape(side * side, -1)
+        return torch.cat([p[:1], cells])
+
+    flipped_first = resized_pool_positions(mirrored(positions, 2), 3)
+    assert torch.allclose(flipped_first, mirrored(bigger, 3), atol=1e-5)
+    with pytest.raises(ValueError, match="square"):
+        resized_pool_positions(torch.randn(4, 8), 3)
+
+
 def test_training_with_a_rendered_set_is_deterministic_and_uses_it(tmp_path):
     first = _tiny_rendered_set(tmp_path / "a.npz", seed=0)
     second = _tiny_rendered_set(tmp_path / "b.npz", seed=250)
@@ -287,8 +309,17 @@ def test_a_training_run_writes_a_loadable_model_folder(tmp_path):
     saved = load_file(str(folder / "open_clip_model.safetensors"))
     start, _, _ = train(seed=4, steps=0, views_per_shape=1, init=folder)
     assert all(torch.equal(v, saved[k].float()) for k, v in start.state_dict().items())
+    # At another input size, the same weights but the attention pool's resampled positions.
+    wider, config, _ = train(seed=4, steps=0, views_per_shape=1, image_size=96, init=folder)
+    assert config["model_cfg"]["vision_cfg"]["image_size"] == 96
+    positions = "visual.attnpool.positional_embedding"
+    for key, value in wider.state_dict().items():
+        expected = saved[key].float()
+        if key == positions:
+            expected = resized_pool_positions(expected, 3)
+        assert torch.equal(value, expected), key
     with pytest.raises(ValueError, match="another config"):
-        train(seed=3, steps=1, views_per_shape=1, image_size=32, init=folder)
+        train(seed=3, steps=1, views_per_shape=1, tower="vit", init=folder)
 
 
 @pytest.mark.parametrize("make", ["cube", "cylinder", "cone", "torus", "pyramid"])

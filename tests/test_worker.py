@@ -41,7 +41,7 @@ from clipmesh.worker.messages import (
     decode_update,
     encode_start,
 )
-from clipmesh.worker.run import Worker, area_downsample, config_from_request
+from clipmesh.worker.run import Worker, config_from_request
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
@@ -464,20 +464,6 @@ def test_stray_output_cannot_reach_the_frame_stream():
     assert [m.fields["message"] for m in messages] == ["one", "the frames", "''"]
     for line in ("stray print", "stray fd write", "stray child process", "stray sys.stdout"):
         assert line in result.stderr.decode()
-
-
-def test_area_downsample_matches_supersampled_block_means():
-    rng = np.random.default_rng(1)
-    image = rng.random((6, 9, 3))
-    small = area_downsample(image, 4)
-    assert small.shape == (3, 4, 3)  # the larger side 4, the other in proportion
-    # Exact area means: repeat each pixel so that both grids align, then average blocks.
-    fine = np.repeat(np.repeat(image, 3, axis=0), 4, axis=1)  # 18 x 36
-    expected = fine.reshape(3, 6, 4, 9, 3).mean(axis=(1, 3))
-    assert np.allclose(small, expected)
-    square = rng.random((16, 16, 4))
-    assert np.allclose(area_downsample(square, 8), mean_of_2x2_blocks(square))
-    assert area_downsample(square, 16) is square
 
 
 def test_a_start_message_carries_the_scene_objects_exactly():

@@ -47,6 +47,7 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(ROOT))
 
 from clipmesh.guidance.shipped import COLOURS, SHAPES, classes  # noqa: E402
+from clipmesh.targets import shrink_image  # noqa: E402
 
 _logger = logging.getLogger("render_blender_shapes")
 
@@ -386,10 +387,9 @@ def render_scene(bpy, spec: dict, size: int, samples: int, path: Path) -> None:
 
 
 def _downsample(image: np.ndarray, size: int) -> np.ndarray:
-    """[H, W, 3] uint8 -> [size, size, 3] uint8 by averaging whole blocks (H a multiple)."""
-    factor = image.shape[0] // size
-    blocks = image.reshape(size, factor, size, factor, 3).astype(np.float64)
-    return np.round(blocks.mean(axis=(1, 3))).astype(np.uint8)
+    """[H, H, 3] uint8 -> [size, size, 3] uint8, the area mean rounded (H a multiple: the
+    mean of whole blocks, exact in float32 for 8-bit values)."""
+    return np.round(shrink_image(image, size)).astype(np.uint8)
 
 
 def render_part(rig: str, views_per_class: int, size: int, part: int, parts: int) -> dict:

@@ -42,12 +42,17 @@ import multiprocessing
 import os
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from ..guidance.shipped import SHAPES, captions
 from .score import held_out_views
+
+if TYPE_CHECKING:
+    from ..optim.loop import ObjectResult
+    from ..scene import Scene
 
 __all__ = [
     "AZIMUTHS",
@@ -67,6 +72,7 @@ __all__ = [
     "held_out_renders",
     "normalised",
     "primitive_image",
+    "primitive_result",
     "sample_surface",
     "shape_distances",
     "turned",
@@ -85,7 +91,6 @@ END_TO_END_SETTINGS = dict(
 JUDGE_MODEL = "offline-shapes-eval"
 JUDGE_DISTANCE = 3.0  # held-out camera distance, in radii of the object's bounding sphere
 AZIMUTHS = 8  # as `python -m clipmesh.eval score` does
-JUDGE_RES = 64  # the shipped models' input size
 SURFACE_POINTS = 2000
 TURNS_DEG = np.arange(0.0, 90.0, 10.0)  # about the vertical axis; the shapes repeat every 90
 
@@ -172,15 +177,11 @@ def end_to_end_runs(prompts: Sequence[str], processes: int = 2, threads: int = 1
             os.environ["OMP_WAIT_POLICY"] = policy
 
 
-def primitive_image(
-    shape: str, colour: str, res: int = 128, azimuth: int = 1, background: float = 1.0
-) -> np.ndarray:
-    """[res,res,3] float32 image of a primitive of the vocabulary in one of its colours, from
-    the judge's held-out pose (azimuth ``azimuth`` of AZIMUTHS), rendered by our renderer on
-    ``background``: a reference image the shipped models know, for image-guided runs."""
+def primitive_result(shape: str, colour: str) -> tuple[Scene, ObjectResult]:
+    """(Scene, ObjectResult) of a primitive of the vocabulary in one of its colours, as if a
+    run had made exactly it: its own mesh, a plain albedo, a flat normal map."""
     from ..guidance.shipped import COLOURS
     from ..optim.loop import ObjectResult
-    from ..optim.preview import render_result
     from ..render.tangents import vertex_normals
     from ..scene import Scene, SceneObject, plain_color
 
@@ -193,11 +194,23 @@ def primitive_image(
         shape, mesh.vertices, normals.numpy(), mesh.faces, uvs, uv_faces, mesh.vertices, albedo,
         np.tile([0.5, 0.5, 1.0], (4, 4, 1)),
     )  # fmt: skip
-    low, high = mesh.vertices.min(0), mesh.vertices.max(0)
+    return Scene([obj], shape), result
+
+
+def primitive_image(
+    shape: str, colour: str, res: int = 128, azimuth: int = 1, background: float = 1.0
+) -> np.ndarray:
+    """[res,res,3] float32 image of a primitive of the vocabulary in one of its colours, from
+    the judge's held-out pose (azimuth ``azimuth`` of AZIMUTHS), rendered by our renderer on
+    ``background``: a reference image the shipped models know, for image-guided runs."""
+    from ..optim.preview import render_result
+
+    scene, result = primitive_result(shape, colour)
+    low, high = result.vertices.min(0), result.vertices.max(0)
     centre = (low + high) / 2
-    radius = float(np.linalg.norm(mesh.vertices - centre, axis=1).max())
+    radius = float(np.linalg.norm(result.vertices - centre, axis=1).max())
     cameras = held_out_views(centre, radius, AZIMUTHS, distance=JUDGE_DISTANCE)
-    view = render_result(Scene([obj], shape), [result], cameras, res=res, background=background)
+    view = render_result(scene, [result], cameras, res=res, background=background)
     return view[azimuth].numpy().astype(np.float32)
 
 
@@ -206,7 +219,7 @@ def primitive_image(
 
 
 def held_out_renders(
-    scene, obj, azimuths: int = AZIMUTHS, distance: float = JUDGE_DISTANCE, res: int = JUDGE_RES
+    scene, obj, res: int, azimuths: int = AZIMUTHS, distance: float = JUDGE_DISTANCE
 ) -> torch.Tensor:
     """[azimuths,res,res,3] renders of the result from the held-out pose, on white."""
     from ..optim.preview import render_result
@@ -220,7 +233,8 @@ def held_out_renders(
 
 class CaptionJudge:
     """Ranks candidate captions (default: all 54 of the offline vocabulary) for a result by
-    the mean cosine similarity of its held-out renders (``held_out_renders``) to each."""
+    the mean cosine similarity of its held-out renders (``held_out_renders``, at the model's
+    own input size) to each."""
 
     def __init__(
         self,
@@ -238,7 +252,8 @@ class CaptionJudge:
     def scores(self, scene, obj) -> np.ndarray:
         """[C] mean similarity of the held-out renders to each caption."""
         with torch.no_grad():
-            images = self.guidance.encode_images(held_out_renders(scene, obj))[0]  # [A,D]
+            renders = held_out_renders(scene, obj, self.guidance.input_sizes[0])
+            images = self.guidance.encode_images(renders)[0]  # [A,D]
             return (images @ self._text.T).mean(0).numpy()
 
     def pick(self, scene, obj) -> str:

@@ -56,6 +56,7 @@ __all__ = [
     "grey_shape_accuracy",
     "model_config",
     "rendered_set_accuracy",
+    "resized_pool_positions",
     "retrieval_accuracy",
     "save",
     "train",
@@ -257,7 +258,8 @@ def train(
     against the classes' captions (image -> text) and each caption against all images, its
     own class's views sharing the target (text -> image). The learning rate warms up over
     ``warmup`` steps, then decays on a cosine. ``init``: a saved model folder to go on
-    training from (its config must be this run's), instead of fresh weights from ``seed``.
+    training from (its config must be this run's, or a ResNet's at another input size:
+    ``_load_weights``), instead of fresh weights from ``seed``.
     ``class_shape_weight``: the weight of the shape-only loss on the class views (0: none).
     """
     config = model_config(image_size, tower)
@@ -328,15 +330,49 @@ def save(model: torch.nn.Module, config: dict, folder: Path) -> Path:
     return path
 
 
+#: The image tower's one tensor that depends on the input size: the attention pool's
+#: positions, [1 + g * g, width] for a g x g grid of features (input / 32 for the ResNet).
+_POOL_POSITIONS = "visual.attnpool.positional_embedding"
+
+
+def _with_image_size(config: dict, size: int) -> dict:
+    """``config`` with the image tower's input size replaced by ``size``."""
+    model = config["model_cfg"]
+    vision = {**model["vision_cfg"], "image_size": size}
+    return {**config, "model_cfg": {**model, "vision_cfg": vision}}
+
+
+def resized_pool_positions(positions: torch.Tensor, grid: int) -> torch.Tensor:
+    """The ResNet attention pool's positions [1 + g * g, w] for a ``grid`` x ``grid`` feature
+    map: the first row (the pooled token's) kept, the g x g rows resampled bicubically, as
+    one image of w channels, to the new grid (align_corners False: each row is the centre
+    of its cell)."""
+    side = math.isqrt(len(positions) - 1)
+    if side * side != len(positions) - 1:
+        raise ValueError(f"{len(positions) - 1} positions are not a square grid")
+    cells = positions[1:].T.reshape(1, -1, side, side)
+    cells = F.interpolate(cells, size=(grid, grid), mode="bicubic", align_corners=False)
+    return torch.cat([positions[:1], cells.reshape(-1, grid * grid).T])
+
+
 def _load_weights(model: torch.nn.Module, config: dict, folder: Path) -> None:
-    """Load a folder written by ``save`` into ``model`` (float32), its config checked first."""
+    """Load a folder written by ``save`` into ``model`` (float32), its config checked first.
+
+    A ResNet model saved at another input size goes on at this run's: its weights are the
+    same but for the attention pool's positions, which are resampled to the new feature grid
+    (``resized_pool_positions``)."""
     from safetensors.torch import load_file
 
     saved = json.loads((folder / "open_clip_config.json").read_text())
-    if saved != config:
+    vision = config["model_cfg"]["vision_cfg"]
+    size, resnet = vision["image_size"], isinstance(vision.get("layers"), list)
+    if saved != config and not (resnet and _with_image_size(saved, size) == config):
         raise ValueError(f"{folder} holds a model of another config than this run's")
-    state = load_file(str(folder / "open_clip_model.safetensors"))
-    model.load_state_dict({k: v.float() for k, v in state.items()})
+    weights = load_file(str(folder / "open_clip_model.safetensors"))
+    state = {k: v.float() for k, v in weights.items()}
+    if saved != config:
+        state[_POOL_POSITIONS] = resized_pool_positions(state[_POOL_POSITIONS], size // 32)
+    model.load_state_dict(state)
 
 
 # --------------------------------------------------------------------------------------------

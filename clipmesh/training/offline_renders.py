@@ -40,7 +40,7 @@ import torch.nn.functional as F
 from ..geometry import TriangleMesh, vertex_normals
 from ..guidance.shipped import COLOURS, SHAPES
 from ..optim.config import preset
-from ..render.augment import random_backgrounds
+from ..render.augment import downsample, random_backgrounds
 from ..render.camera import (
     Cameras,
     held_out_camera,
@@ -62,7 +62,6 @@ __all__ = [
     "normalized_mesh",
     "render_caption_views",
     "render_pool",
-    "resize",
     "vary_rendered",
 ]
 
@@ -148,17 +147,10 @@ def training_cameras(n: int, generator: torch.Generator) -> Cameras:
     return _concat([optimizer_views, framed_cameras(n - first, generator)])
 
 
-def resize(images: torch.Tensor, size: int) -> torch.Tensor:
-    """[B,H,W,C] -> [B,size,size,C], antialiased bicubic as ClipGuidance resizes renders."""
-    x = images.permute(0, 3, 1, 2)
-    x = F.interpolate(x, size=(size, size), mode="bicubic", align_corners=False, antialias=True)
-    return x.permute(0, 2, 3, 1)
-
-
 def _backgrounds(n: int, size: int, generator: torch.Generator) -> torch.Tensor:
     """[n,size,size,3] random_backgrounds made at BACKGROUND_SUPERSAMPLE x size, downsampled."""
     big = size * BACKGROUND_SUPERSAMPLE
-    return resize(random_backgrounds(n, big, big, generator), size)
+    return downsample(random_backgrounds(n, big, big, generator), size)
 
 
 @dataclass
@@ -189,7 +181,8 @@ def _render_chunk(
             layers=1,
             offsets=offsets,
         )
-    return resize(out.image[..., :1], size).half(), resize(out.alpha, size).clamp(0, 1).half()
+    shading = downsample(out.image[..., :1], size).half()
+    return shading, downsample(out.alpha, size).clamp(0, 1).half()
 
 
 def render_pool(views_per_shape: int, size: int, generator: torch.Generator) -> ShadingPool:
@@ -268,7 +261,7 @@ def load_rendered_set(path: Path, size: int | None = None) -> RenderedSet:
         labels = torch.from_numpy(data["labels"]).long()
         rig = json.loads(str(data["meta"]))["rig"]
     if size is not None and pixels.shape[1] != size:
-        pixels = resize(pixels, size).clamp(0.0, 1.0)
+        pixels = downsample(pixels, size).clamp(0.0, 1.0)
     return RenderedSet(pixels.half(), labels, rig)
 
 

@@ -46,6 +46,7 @@ from ..geometry import MeshError
 from ..optim.config import Config, preset
 from ..protocol import BLENDER_TO_WORKER, MessageReader, ProtocolError, write_message
 from ..scene import Scene
+from ..targets import shrink_image
 from . import messages
 from .messages import ObjectUpdate, StartRequest
 
@@ -57,7 +58,6 @@ __all__ = [
     "EXIT_ERROR",
     "EXIT_INPUT",
     "Worker",
-    "area_downsample",
     "config_from_request",
     "main",
     "take_std_streams",
@@ -172,33 +172,7 @@ def config_from_request(request: StartRequest) -> Config:
 
 
 # --------------------------------------------------------------------------------------------
-# Output: maps as streamed pixels
-
-
-def _area_weights(n_in: int, n_out: int) -> np.ndarray:
-    """[n_out, n_in]: the share of each input pixel in each output pixel (rows sum to 1)."""
-    edges = np.arange(n_out + 1) * (n_in / n_out)
-    pixels = np.arange(n_in)
-    low = np.maximum(edges[:-1, None], pixels[None, :])
-    high = np.minimum(edges[1:, None], pixels[None, :] + 1)
-    weights = np.clip(high - low, 0.0, None)
-    return weights / weights.sum(axis=1, keepdims=True)
-
-
-def area_downsample(image: np.ndarray, max_side: int) -> np.ndarray:
-    """[H,W,C] -> [h,w,C] with max(h, w) <= max_side, each output pixel the mean of the input
-    area it covers (box filter, exact for any ratio); the image itself if already small."""
-    h, w = image.shape[:2]
-    if max(h, w) <= max_side:
-        return image
-    scale = max_side / max(h, w)
-    out_h = max_side if h >= w else max(1, round(h * scale))
-    out_w = max_side if w >= h else max(1, round(w * scale))
-    if h % out_h == 0 and w % out_w == 0:  # whole blocks (power-of-two maps): a reshape
-        blocks = image.reshape(out_h, h // out_h, out_w, w // out_w, -1)
-        return blocks.mean(axis=(1, 3))
-    rows = np.tensordot(_area_weights(h, out_h), image, axes=(1, 0))
-    return np.einsum("jw,hwc->hjc", _area_weights(w, out_w), rows)
+# Output values
 
 
 def _finite(value: float) -> float | None:
@@ -306,7 +280,7 @@ class Worker:
             if maps:
                 albedo, normal = obj.albedo, obj.normal_map
                 if max_side is not None:
-                    albedo, normal = (area_downsample(m, max_side) for m in (albedo, normal))
+                    albedo, normal = (shrink_image(m, max_side) for m in (albedo, normal))
                 albedo, normal = messages.pixels_from_map(albedo), messages.pixels_from_map(normal)
             sent = {"vertices": vertices, "albedo": albedo, "normal map": normal}
             for what, values in sent.items():
