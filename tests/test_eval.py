@@ -539,11 +539,13 @@ def test_the_caption_judge_sees_a_result_at_its_models_own_input_size(models):
     assert judge.guidance.input_sizes == [32]
     scene, result = primitive_result("cube", "red")
     scores = judge.scores(scene, result)
+    with torch.no_grad():
+        text = judge.guidance.encode_text(CAPTIONS)[0]
 
     def similarities(res: int) -> np.ndarray:
         with torch.no_grad():
             images = judge.guidance.encode_images(held_out_renders(scene, result, res))[0]
-        return (images @ judge._text.T).mean(0).numpy()
+        return (images @ text.T).mean(0).numpy()
 
     np.testing.assert_allclose(scores, similarities(32), rtol=0, atol=1e-6)
     assert np.abs(scores - similarities(64)).max() > 1e-4  # the size matters: this can fail

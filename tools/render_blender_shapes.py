@@ -386,12 +386,6 @@ def render_scene(bpy, spec: dict, size: int, samples: int, path: Path) -> None:
     bpy.ops.render.render(write_still=True)
 
 
-def _downsample(image: np.ndarray, size: int) -> np.ndarray:
-    """[H, H, 3] uint8 -> [size, size, 3] uint8, the area mean rounded (H a multiple: the
-    mean of whole blocks, exact in float32 for 8-bit values)."""
-    return np.round(shrink_image(image, size)).astype(np.uint8)
-
-
 def render_part(rig: str, views_per_class: int, size: int, part: int, parts: int) -> dict:
     """Images ``part``, ``part + parts``, ... of the set: {"images", "labels", "scenes"}."""
     import bpy
@@ -408,7 +402,8 @@ def render_part(rig: str, views_per_class: int, size: int, part: int, parts: int
             render_scene(bpy, spec, RENDER_SIZE[rig], SAMPLES[rig], path)
             with Image.open(path) as png:
                 pixels = np.asarray(png.convert("RGB"))
-            images.append(_downsample(pixels, size))
+            # The area mean of whole blocks (the render a multiple of ``size``), rounded.
+            images.append(np.round(shrink_image(pixels, size)).astype(np.uint8))
             labels.append(label)
             scenes.append(spec)
     return {"images": np.stack(images), "labels": np.asarray(labels), "scenes": scenes}
