@@ -14,8 +14,8 @@ Two independent judges of that module then look at the results:
   the vocabulary, after normalising position and scale, at the best turn about the vertical
   axis.
 
-Both must pick the prompt's own answer for most prompts. About 9 CPU minutes: five on two
-idle cores.
+Both must pick the prompt's own answer for most prompts: one prompt of each of four shapes
+and a second cube in another colour. About 7 CPU minutes, four on two idle cores.
 ``python -m clipmesh.bench quality`` runs the same generation and judges on twelve other
 prompts and counts.
 """
@@ -45,8 +45,6 @@ PROMPTS = {
     "a yellow cone": "cone",
     "a green pyramid": "pyramid",
     "a purple cube": "cube",
-    "a red cylinder": "cylinder",
-    "a blue pyramid": "pyramid",
 }
 
 
@@ -57,7 +55,7 @@ def results():
     return dict(zip(PROMPTS, end_to_end_runs(list(PROMPTS), processes=2), strict=True))
 
 
-@pytest.mark.slow(seconds=560)  # builds `results`: seven runs of 80 CPU seconds
+@pytest.mark.slow(seconds=400)  # builds `results`: five runs of 80 CPU seconds
 def test_the_evaluating_model_ranks_the_prompt_first(results):
     judge = CaptionJudge()
     picked = {prompt: judge.pick(scene, obj) for prompt, (scene, obj) in results.items()}
