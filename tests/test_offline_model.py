@@ -40,7 +40,12 @@ from clipmesh.training.offline_clip import (
     train,
     train_and_save,
 )
-from clipmesh.training.offline_renders import draw_rendered, load_rendered_set, vary_rendered
+from clipmesh.training.offline_renders import (
+    draw_rendered,
+    load_rendered_set,
+    pooled,
+    vary_rendered,
+)
 
 MAX_BYTES = 10 * 1024 * 1024
 # Training seeds are 1 and 2 (pool renders, batches) and their evaluation seeds 1001-1004:
@@ -48,13 +53,18 @@ MAX_BYTES = 10 * 1024 * 1024
 MIN_ACCURACY = 0.9
 FRESH_SEED = 777
 DATA = Path(__file__).resolve().parent / "data"
-#: Cycles renders of a rig the training never used: turntable camera, two spot lights, gradient
-#: world, checker floor, Khronos PBR Neutral or contrast looks; two per class.
-BLENDER_HELD_OUT = DATA / "blender_held_out.npz"
-#: The shipped models caption 0.72 (offline-shapes) and 0.80 (offline-shapes-eval) of them
-#: right (models trained on our renderer alone: 0.10 and 0.12); the goal is 0.8 for both
-#: (docs/OFFLINE_MODEL.md, "Measured").
-MIN_BLENDER_ACCURACY = 0.7
+#: Cycles renders of rigs the training never used, two per class: ``held-out`` (turntable
+#: camera, two spot lights, gradient world, checker floor, Khronos PBR Neutral or contrast
+#: looks) and ``outdoor`` (long lenses near the ground, a daylight sky the only light, a
+#: cellular floor, other looks), the second made after the training's rigs were chosen.
+BLENDER_HELD_OUT = {
+    "held-out": DATA / "blender_held_out.npz",
+    "outdoor": DATA / "blender_outdoor.npz",
+}
+#: The shipped models caption 0.86 / 0.85 (offline-shapes) and 0.92 / 0.82
+#: (offline-shapes-eval) of them right (models trained on our renderer alone: 0.10 and 0.12
+#: of the first; docs/OFFLINE_MODEL.md, "Measured"): at least 0.8 is what they are shipped for.
+MIN_BLENDER_ACCURACY = 0.8
 
 
 @pytest.fixture(autouse=True)
@@ -73,22 +83,24 @@ def test_shipped_model_retrieves_captions_of_fresh_renders(name):
     )
 
 
-def test_the_held_out_blender_set_is_every_class_twice_from_its_own_rig():
-    # What the next test's figure means: 54 classes, two renders each, not the training rig.
-    rendered = load_rendered_set(BLENDER_HELD_OUT, 128)
-    assert rendered.rig == "held-out"
+@pytest.mark.parametrize("rig", sorted(BLENDER_HELD_OUT))
+def test_the_held_out_blender_sets_are_every_class_twice_from_their_own_rig(rig):
+    # What the next test's figure means: 54 classes, two renders each, not a training rig.
+    rendered = load_rendered_set(BLENDER_HELD_OUT[rig], 128)
+    assert rendered.rig == rig
     assert rendered.images.shape == (108, 128, 128, 3)
     assert torch.bincount(rendered.labels, minlength=54).tolist() == [2] * 54
     assert len(classes()) == 54
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED_MODELS))
-def test_shipped_model_captions_blender_renders_of_a_set_up_it_never_saw(name):
+def test_shipped_model_captions_blender_renders_of_set_ups_it_never_saw(name):
     guidance = ClipGuidance([ModelSpec(name, None)])
-    accuracy = rendered_set_accuracy(guidance, BLENDER_HELD_OUT)
-    assert accuracy >= MIN_BLENDER_ACCURACY, (
-        f"{name}: {accuracy:.3f} of the held-out Blender renders captioned right"
-    )
+    for rig, path in BLENDER_HELD_OUT.items():
+        accuracy = rendered_set_accuracy(guidance, path)
+        assert accuracy >= MIN_BLENDER_ACCURACY, (
+            f"{name}: {accuracy:.3f} of the {rig} Blender renders captioned right"
+        )
 
 
 @pytest.mark.parametrize("name", sorted(SHIPPED_MODELS))
@@ -191,6 +203,22 @@ def test_a_rendered_set_is_drawn_by_class_resized_and_sometimes_mirrored(tmp_pat
     assert all(torch.equal(d, own) or m for d, m in zip(drawn, mirrored, strict=True))
     assert 5 < sum(mirrored) < 35  # about half of them
 
+    # Pooled with a second rig's set, a class is drawn from both, and only from its own class.
+    second = load_rendered_set(_tiny_rendered_set(tmp_path / "other.npz", seed=90), 32)
+    both = pooled([rendered, second])
+    assert both.rig == "test+test" and len(both.labels) == 108
+    assert torch.equal(both.of_class(7), torch.tensor([7, 61]))
+    drawn = draw_rendered(both, [7] * 40, generator)
+    sources = {
+        k
+        for d in drawn
+        for k, image in enumerate((own, second.images[7].float()))
+        if torch.equal(d, image) or torch.equal(d, image.flip(1))
+    }
+    assert sources == {0, 1}
+    with pytest.raises(ValueError, match="sizes"):
+        pooled([rendered, load_rendered_set(tmp_path / "other.npz", 16)])
+
 
 def test_a_varied_render_moves_and_changes_tone_but_keeps_its_hues():
     # A red-orange disc on a grey background: every pixel's channel order (its hue family)
@@ -242,9 +270,9 @@ def test_training_with_a_rendered_set_is_deterministic_and_uses_it(tmp_path):
     torch.use_deterministic_algorithms(True)
     try:
         kwargs = dict(steps=2, views_per_shape=2, warmup=1, log_every=1, views_per_class=2)
-        runs = [train(seed=5, rendered=first, **kwargs) for _ in range(2)]
-        other = train(seed=5, rendered=second, **kwargs)
-        shaped = train(seed=5, rendered=first, class_shape_weight=0.5, **kwargs)
+        runs = [train(seed=5, rendered=[first], **kwargs) for _ in range(2)]
+        other = train(seed=5, rendered=[second], **kwargs)
+        shaped = train(seed=5, rendered=[first], class_shape_weight=0.5, **kwargs)
     finally:
         torch.use_deterministic_algorithms(False)
     (a, _, log_a), (b, _, _) = runs
@@ -254,7 +282,7 @@ def test_training_with_a_rendered_set_is_deterministic_and_uses_it(tmp_path):
     assert _digest(other[0]) != _digest(a)
     assert _digest(shaped[0]) != _digest(a)  # the class views' shape loss reaches the model
     with pytest.raises(ValueError, match="rendered_views_per_class"):
-        train(seed=5, rendered=first, rendered_views_per_class=2, **kwargs)
+        train(seed=5, rendered=[first], rendered_views_per_class=2, **kwargs)
 
 
 def test_the_class_views_shape_loss_ranks_the_six_shapes_of_the_views_own_colour():
@@ -344,3 +372,29 @@ def test_primitives_are_closed_outward_manifolds(make):
     assert 0.95 * exact <= volume <= exact * (1 + 1e-9)
     assert mesh.uv_faces.shape == f.shape
     assert (mesh.uvs >= 0).all() and (mesh.uvs <= 1).all()
+
+
+def test_the_training_scripts_rendered_sets_name_rigs_files_or_none(tmp_path, monkeypatch):
+    """``--rendered``: a training rig's name is its cached set (never re-rendered once there),
+    a file stays itself, ``none`` alone means our renderer only."""
+    import importlib.util
+
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location(
+        "train_offline_model", root / "tools" / "train_offline_model.py"
+    )
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    monkeypatch.setenv("CLIPMESH_CACHE", str(tmp_path))
+    rendered = []
+    monkeypatch.setattr(script, "render_set", lambda rig, *args: rendered.append(rig))
+    studio = tmp_path / "offline-renders" / "blender-studio-96x54-128px.npz"
+    studio.parent.mkdir()
+    studio.touch()
+    assert script.rendered_sets(["studio", "my.npz"]) == (str(studio), "my.npz")
+    assert rendered == []
+    script.rendered_sets(["train"])
+    assert rendered == ["train"]  # not cached yet: rendered there
+    assert script.rendered_sets(["none"]) == ()
+    with pytest.raises(ValueError, match="none"):
+        script.rendered_sets(["none", "studio"])

@@ -1,6 +1,6 @@
 """tools/render_blender_shapes.py: the rigs of Blender's renders of the offline vocabulary.
 
-The held-out rig must be a set-up the training rig never draws (its figure in
+The held-out rigs must be set-ups the training rigs never draw (its figure in
 docs/OFFLINE_MODEL.md means "another renderer set-up", not "other draws of the same one"); the
 training rig must cover the views every preset shows CLIP; a scene is a function of its index
 alone (so a set is the same whatever the number of rendering processes); and a render shows the
@@ -26,6 +26,8 @@ shapes_tool = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(shapes_tool)
 
 DRAWS = 400
+#: The rigs of the sets the models are measured on, never trained on.
+HELD_OUT_RIGS = ("held-out", "outdoor")
 
 
 def _scenes(rig: str, n: int = DRAWS) -> list[dict]:
@@ -52,16 +54,31 @@ def _union(scenes: list[dict]) -> dict[str, set]:
     return found
 
 
-def test_the_held_out_rig_shares_no_light_world_floor_or_tone_with_training():
-    train, held_out = _union(_scenes("train")), _union(_scenes("held-out", 108))
+@pytest.mark.parametrize("held_out_rig", HELD_OUT_RIGS)
+@pytest.mark.parametrize("rig", shapes_tool.TRAINING_RIGS)
+def test_the_held_out_rigs_share_no_light_world_floor_or_tone_with_training(rig, held_out_rig):
+    train, held_out = _union(_scenes(rig)), _union(_scenes(held_out_rig, 108))
     for key in ("lights", "world", "floor", "tone"):
         assert not train[key] & held_out[key], (key, train[key] & held_out[key])
     # And its camera is rolled and never shifted, where training's is shifted and never rolled.
     assert held_out["camera"] == {(True, True)} and train["camera"] == {(False, False)}
 
 
-def test_the_training_cameras_cover_every_presets_views():
-    cameras = [s["camera"] for s in _scenes("train")]
+def test_the_studio_rig_widens_the_training_rigs_light_floor_and_surfaces():
+    """What the studio rig adds: several lights at once, patterned floors, shinier surfaces."""
+    train, studio = _scenes("train"), _scenes("studio")
+    assert {len(s["lights"]) for s in train} == {1}
+    assert {len(s["lights"]) for s in studio} == {2, 3}
+    floors = {None if s["floor"] is None else s["floor"]["kind"] for s in studio}
+    assert floors == {None, *shapes_tool.FLOOR_PATTERNS}
+    assert min(s["roughness"] for s in studio) < 0.1 < 0.25 <= min(s["roughness"] for s in train)
+    # Its cameras are the training rig's kind: shifted, never rolled.
+    assert _union(studio)["camera"] == {(False, False)}
+
+
+@pytest.mark.parametrize("rig", shapes_tool.TRAINING_RIGS)
+def test_the_training_cameras_cover_every_presets_views(rig):
+    cameras = [s["camera"] for s in _scenes(rig)]
     fov = [c["fov_deg"] for c in cameras]
     distance = [c["distance"] for c in cameras]
     elevation = [c["elevation_deg"] for c in cameras]

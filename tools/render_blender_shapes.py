@@ -11,9 +11,19 @@ a *rig*: how camera, lights, world, floor, material, geometry and view transform
   (a quarter at the paper's distances and fields of view, the rest framed closer) with image
   offsets up to 0.25 NDC, roughness and specular varied, objects stretched, bevelled or
   subdivided.
+- ``studio``: more of what photographs and other set-ups vary, for the training too: two or
+  three tinted lights of those kinds at once, a world of a stronger tint, a patterned floor
+  (noise, bricks or waves) three times in four, surfaces from mirror-like to matte (roughness
+  0.05-0.9), exposure +-0.6; the cameras and objects as ``train``'s. It keeps clear of the
+  held-out rig's set-up: no spot light, no gradient world, no checker, none of its looks.
 - ``held-out``: a set-up the training never used, for measuring. A turntable camera (35 or
   50 mm lens, rolled a little, no offset) at 256 px, two spot lights, a gradient world, a
   checker floor, Khronos PBR Neutral or a contrast look.
+- ``outdoor``: a second set-up the training never used, made after the training rigs were
+  chosen (the held-out set had shown what they lacked, so it no longer measures a set-up
+  nobody looked at). Long lenses (70 or 85 mm) near the ground, rolled a little, no offset, at
+  256 px; a daylight sky (Preetham) the only light; a cellular floor; AgX Medium High
+  Contrast, Filmic Medium Low Contrast or Khronos PBR Neutral.
 - ``default``: the scene a new user makes: Principled BSDF at its defaults in the colour, a sun,
   a grey world, Blender's default view transform (AgX), the startup camera's direction, lens and
   distance to the startup cube, 256 px.
@@ -25,6 +35,7 @@ them (the view transform applied), [N, size, size, 3], row 0 at the top.
 Usage (the project's .venv has bpy):
     python tools/render_blender_shapes.py train --views-per-class 64 --out train.npz
     python tools/render_blender_shapes.py held-out --views-per-class 2 --out held_out.npz
+    python tools/render_blender_shapes.py outdoor --views-per-class 2 --out outdoor.npz
 """
 
 from __future__ import annotations
@@ -51,12 +62,16 @@ from clipmesh.targets import shrink_image  # noqa: E402
 
 _logger = logging.getLogger("render_blender_shapes")
 
-RIGS = ("train", "held-out", "default")
+RIGS = ("train", "studio", "held-out", "outdoor", "default")
+#: The rigs the models learn from.
+TRAINING_RIGS = ("train", "studio")
 #: Seed of each rig's scenes: the held-out and default sets share no draw with training.
-RIG_SEEDS = {"train": 11, "held-out": 22, "default": 33}
+RIG_SEEDS = {"train": 11, "held-out": 22, "default": 33, "studio": 44, "outdoor": 55}
 #: Pixels rendered per image side, then stored at the set's size (area-averaged).
-RENDER_SIZE = {"train": 128, "held-out": 256, "default": 256}
-SAMPLES = {"train": 8, "held-out": 16, "default": 16}
+RENDER_SIZE = {"train": 128, "studio": 128, "held-out": 256, "outdoor": 256, "default": 256}
+SAMPLES = {"train": 8, "studio": 8, "held-out": 16, "outdoor": 16, "default": 16}
+#: The studio rig's patterned floors (``_floor_object``).
+FLOOR_PATTERNS = ("noise", "brick", "wave")
 #: The shapes with sharp edges (bevelled) and the smooth ones (subdivided).
 SHARP_SHAPES = ("cube", "cylinder", "cone", "pyramid")
 
@@ -79,6 +94,92 @@ def _direction(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
     return np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
 
 
+def _training_camera(rng: np.random.Generator) -> dict:
+    """A training rig's camera: a quarter at the paper preset's ranges, the rest framed closer,
+    shifted up to 0.25 NDC, never rolled."""
+    optimizer_like = rng.random() < 0.25
+    if optimizer_like:  # the paper preset's ranges
+        fov = rng.uniform(30.0, 90.0)
+        distance = rng.uniform(5.0, 12.0)
+        elevation = 90.0 * rng.beta(1.0, 5.0)
+    else:
+        fov = rng.uniform(30.0, 60.0)
+        distance = rng.uniform(3.0, 7.0)
+        elevation = rng.uniform(0.0, 60.0)
+    return {
+        "fov_deg": float(fov),
+        "distance": float(distance),
+        "elevation_deg": float(elevation),
+        "azimuth_deg": float(rng.uniform(0.0, 360.0)),
+        "shift": (rng.uniform(-0.125, 0.125, 2)).tolist(),  # 0.25 NDC at most
+        "roll_deg": 0.0,
+    }
+
+
+def _train_set_up(rng: np.random.Generator) -> dict:
+    """The ``train`` rig's lights, world, floor and tone: one light, half the time a plain floor."""
+    kind = ["SUN", "POINT", "AREA"][int(rng.integers(3))]
+    light = {
+        "type": kind,
+        "direction": _direction(rng.uniform(0, 360), rng.uniform(15, 80)).tolist(),
+        "colour": _tint(rng, 1.0, 0.15)[:3],
+        "distance": float(rng.uniform(4.0, 8.0)),
+        "strength": float(rng.uniform(0.5, 1.6)),
+    }
+    world = {"kind": "flat", "colour": _tint(rng, rng.uniform(0.02, 0.6), 0.3)}
+    floor = (
+        {
+            "kind": "plain",
+            "colour": _tint(rng, rng.uniform(0.05, 0.8), 0.2),
+            "roughness": float(rng.uniform(0.3, 1.0)),
+        }
+        if rng.random() < 0.5
+        else None
+    )
+    return {
+        "lights": [light],
+        "world": world,
+        "floor": floor,
+        "view_transform": ["Standard", "Filmic", "AgX"][int(rng.integers(3))],
+        "look": "None",
+        "exposure": float(rng.uniform(-0.3, 0.3)),
+    }
+
+
+def _studio_set_up(rng: np.random.Generator) -> dict:
+    """The ``studio`` rig's lights, world, floor and tone (module doc): a key light and one or
+    two others, each of its own kind and tint, so that a grey object takes a hue of the light's."""
+    lights = []
+    for k in range(int(rng.integers(2, 4))):
+        lights.append(
+            {
+                "type": ["SUN", "POINT", "AREA"][int(rng.integers(3))],
+                "direction": _direction(rng.uniform(0, 360), rng.uniform(10, 80)).tolist(),
+                "colour": _tint(rng, 1.0, 0.3)[:3],
+                "distance": float(rng.uniform(4.0, 8.0)),
+                "strength": float(rng.uniform(0.6, 1.4) if k == 0 else rng.uniform(0.15, 0.7)),
+            }
+        )
+    floor = None
+    if rng.random() < 0.75:
+        floor = {
+            "kind": FLOOR_PATTERNS[int(rng.integers(len(FLOOR_PATTERNS)))],
+            "colour": _tint(rng, rng.uniform(0.03, 0.5), 0.3),
+            "colour2": _tint(rng, rng.uniform(0.2, 0.9), 0.3),
+            "scale": float(rng.uniform(2.0, 12.0)),
+            "roughness": float(rng.uniform(0.2, 1.0)),
+        }
+    world = {"kind": "flat", "colour": _tint(rng, rng.uniform(0.02, 0.5), 0.45)}
+    return {
+        "lights": lights,
+        "world": world,
+        "floor": floor,
+        "view_transform": ["Standard", "Filmic", "AgX"][int(rng.integers(3))],
+        "look": "None",
+        "exposure": float(rng.uniform(-0.6, 0.6)),
+    }
+
+
 def draw_scene(rig: str, index: int, shape: str, colour: str) -> dict:
     """The random scene of image ``index`` of ``rig``: plain numbers, so it can be logged."""
     rng = np.random.default_rng([RIG_SEEDS[rig], index])
@@ -89,51 +190,18 @@ def draw_scene(rig: str, index: int, shape: str, colour: str) -> dict:
     stretch = rng.uniform(0.85, 1.15, 3)
     if shape in ("sphere", "cube", "torus"):
         stretch[1] = stretch[0]  # their identity is their symmetry
-    if rig == "train":
+    if rig in TRAINING_RIGS:
         scene["stretch"] = stretch.tolist()
-        scene["roughness"] = float(rng.uniform(0.25, 0.9))
-        scene["specular"] = float(rng.uniform(0.2, 0.7))
+        studio = rig == "studio"
+        scene["roughness"] = float(rng.uniform(0.05, 0.9) if studio else rng.uniform(0.25, 0.9))
+        scene["specular"] = float(rng.uniform(0.2, 0.8) if studio else rng.uniform(0.2, 0.7))
         scene["bevel"] = float(rng.uniform(0.02, 0.08)) if rng.random() < 0.5 else 0.0
         scene["subdivide"] = bool(rng.random() < 0.5)
-        optimizer_like = rng.random() < 0.25
-        if optimizer_like:  # the paper preset's ranges
-            fov = rng.uniform(30.0, 90.0)
-            distance = rng.uniform(5.0, 12.0)
-            elevation = 90.0 * rng.beta(1.0, 5.0)
+        scene["camera"] = _training_camera(rng)
+        if studio:
+            scene.update(_studio_set_up(rng))
         else:
-            fov = rng.uniform(30.0, 60.0)
-            distance = rng.uniform(3.0, 7.0)
-            elevation = rng.uniform(0.0, 60.0)
-        scene["camera"] = {
-            "fov_deg": float(fov),
-            "distance": float(distance),
-            "elevation_deg": float(elevation),
-            "azimuth_deg": float(rng.uniform(0.0, 360.0)),
-            "shift": (rng.uniform(-0.125, 0.125, 2)).tolist(),  # 0.25 NDC at most
-            "roll_deg": 0.0,
-        }
-        kind = ["SUN", "POINT", "AREA"][int(rng.integers(3))]
-        light = {
-            "type": kind,
-            "direction": _direction(rng.uniform(0, 360), rng.uniform(15, 80)).tolist(),
-            "colour": _tint(rng, 1.0, 0.15)[:3],
-            "distance": float(rng.uniform(4.0, 8.0)),
-            "strength": float(rng.uniform(0.5, 1.6)),
-        }
-        scene["lights"] = [light]
-        scene["world"] = {"kind": "flat", "colour": _tint(rng, rng.uniform(0.02, 0.6), 0.3)}
-        scene["floor"] = (
-            {
-                "kind": "plain",
-                "colour": _tint(rng, rng.uniform(0.05, 0.8), 0.2),
-                "roughness": float(rng.uniform(0.3, 1.0)),
-            }
-            if rng.random() < 0.5
-            else None
-        )
-        scene["view_transform"] = ["Standard", "Filmic", "AgX"][int(rng.integers(3))]
-        scene["look"] = "None"
-        scene["exposure"] = float(rng.uniform(-0.3, 0.3))
+            scene.update(_train_set_up(rng))
     elif rig == "held-out":
         scene["stretch"] = stretch.tolist()
         scene["roughness"] = float(rng.uniform(0.1, 0.5))
@@ -185,6 +253,42 @@ def draw_scene(rig: str, index: int, shape: str, colour: str) -> dict:
             "Filmic": "High Contrast",
         }[scene["view_transform"]]
         scene["exposure"] = 0.0
+    elif rig == "outdoor":
+        scene["stretch"] = stretch.tolist()
+        scene["roughness"] = float(rng.uniform(0.2, 0.7))
+        scene["specular"] = 0.5
+        scene["bevel"] = 0.03 if shape in SHARP_SHAPES else 0.0
+        scene["subdivide"] = shape not in SHARP_SHAPES
+        fov = [23.9, 28.8][int(rng.integers(2))]  # 85 and 70 mm on Blender's 36 mm sensor
+        fill = rng.uniform(0.5, 0.65)
+        scene["camera"] = {
+            "fov_deg": fov,
+            "distance": float(1.0 / (fill * math.tan(math.radians(fov) / 2))),
+            "elevation_deg": float([5.0, 15.0, 30.0][int(rng.integers(3))]),
+            "azimuth_deg": float(rng.uniform(0.0, 360.0)),
+            "shift": [0.0, 0.0],
+            "roll_deg": float(rng.uniform(-5.0, 5.0)),
+        }
+        scene["lights"] = []  # the sky's sun and the sky light the object
+        scene["world"] = {
+            "kind": "sky",
+            "sun_elevation_deg": float(rng.uniform(15.0, 60.0)),
+            "sun_azimuth_deg": float(rng.uniform(0.0, 360.0)),
+            "strength": float(rng.uniform(0.6, 1.2)),
+        }
+        scene["floor"] = {
+            "kind": "voronoi",
+            "colour": _tint(rng, rng.uniform(0.1, 0.3), 0.15),
+            "colour2": _tint(rng, rng.uniform(0.3, 0.6), 0.15),
+            "scale": float(rng.uniform(20.0, 60.0)),
+            "roughness": 0.8,
+        }
+        scene["view_transform"], scene["look"] = [
+            ("AgX", "AgX - Medium High Contrast"),
+            ("Filmic", "Medium Low Contrast"),
+            ("Khronos PBR Neutral", "None"),
+        ][int(rng.integers(3))]
+        scene["exposure"] = 0.0
     else:  # default
         scene["stretch"] = [1.0, 1.0, 1.0]
         scene["roughness"] = 0.5
@@ -227,6 +331,9 @@ def draw_scene(rig: str, index: int, shape: str, colour: str) -> dict:
 SUN_STRENGTH = 3.0
 LOCAL_POWER_PER_M2 = 3.0 * 4.0 * math.pi
 SPOT_SIZE_DEG = 45.0
+# The Preetham sky's radiance at strength 1 is many times a strength-3 sun's light: scaled down
+# to about as bright an object.
+SKY_STRENGTH = 1.0
 
 
 def _look_at(obj, eye: np.ndarray, target=(0.0, 0.0, 0.0), roll_deg: float = 0.0) -> None:
@@ -288,6 +395,26 @@ def _floor_object(bpy, spec: dict, height: float):
         checker.inputs["Color2"].default_value = spec["colour2"]
         checker.inputs["Scale"].default_value = 40.0
         links.new(checker.outputs["Color"], bsdf.inputs["Base Color"])
+    elif spec["kind"] == "brick":
+        bricks = nodes.new("ShaderNodeTexBrick")
+        bricks.inputs["Color1"].default_value = spec["colour"]
+        bricks.inputs["Color2"].default_value = spec["colour2"]
+        bricks.inputs["Mortar"].default_value = spec["colour"]
+        bricks.inputs["Scale"].default_value = spec["scale"]
+        links.new(bricks.outputs["Color"], bsdf.inputs["Base Color"])
+    elif spec["kind"] in ("noise", "wave", "voronoi"):  # a scalar pattern between two colours
+        node, output = {
+            "noise": ("ShaderNodeTexNoise", "Fac"),
+            "wave": ("ShaderNodeTexWave", "Fac"),
+            "voronoi": ("ShaderNodeTexVoronoi", "Distance"),
+        }[spec["kind"]]
+        pattern = nodes.new(node)
+        pattern.inputs["Scale"].default_value = spec["scale"]
+        ramp = nodes.new("ShaderNodeValToRGB")
+        ramp.color_ramp.elements[0].color = spec["colour"]
+        ramp.color_ramp.elements[1].color = spec["colour2"]
+        links.new(pattern.outputs[output], ramp.inputs["Fac"])
+        links.new(ramp.outputs["Color"], bsdf.inputs["Base Color"])
     else:
         bsdf.inputs["Base Color"].default_value = spec["colour"]
     floor.data.materials.append(material)
@@ -309,6 +436,14 @@ def _world(bpy, spec: dict):
         links.new(coords.outputs["Generated"], separate.inputs["Vector"])
         links.new(separate.outputs["Z"], ramp.inputs["Fac"])
         links.new(ramp.outputs["Color"], background.inputs["Color"])
+    elif spec["kind"] == "sky":  # a daylight sky with its sun, the scene's only light
+        sky = nodes.new("ShaderNodeTexSky")
+        sky.sky_type = "PREETHAM"
+        direction = _direction(spec["sun_azimuth_deg"], spec["sun_elevation_deg"])
+        sky.sun_direction = direction.tolist()
+        sky.turbidity = 3.0
+        links.new(sky.outputs["Color"], background.inputs["Color"])
+        background.inputs["Strength"].default_value = spec["strength"] * SKY_STRENGTH
     else:
         background.inputs["Color"].default_value = spec["colour"]
     return world

@@ -5,10 +5,12 @@ the loss are described there and in ``clipmesh.training.offline_renders``. The m
 (``open_clip_config.json``, ``open_clip_model.safetensors`` and the run's ``training.json``)
 goes to OUT/NAME, by default among the shipped models.
 
-Blender's share of the training images is rendered once by ``tools/render_blender_shapes.py``
-into the project's cache (``$CLIPMESH_CACHE``, else ~/.cache/clipmesh) the first time it is
-needed, then read from there; ``--rendered none`` trains on our renderer's images alone. The
-models are evaluated on the held-out Blender sets shipped in tests/data as well.
+Blender's share of the training images comes from the sets of its training rigs (``train``,
+``studio``), each rendered once by ``tools/render_blender_shapes.py`` into the project's cache
+(``$CLIPMESH_CACHE``, else ~/.cache/clipmesh) the first time it is needed, then read from there;
+``--rendered`` names the rigs or files to draw from (repeatable: the sets are pooled), ``--rendered
+none`` trains on our renderer's images alone. The models are evaluated on the held-out Blender
+sets shipped in tests/data as well.
 
 Usage:
     python tools/train_offline_model.py --name offline-shapes --seed 1
@@ -31,25 +33,36 @@ if str(ROOT) not in sys.path:  # run as a script from anywhere
 from clipmesh.cache import cache_root  # noqa: E402
 from clipmesh.guidance.shipped import MODELS_DIR  # noqa: E402
 from clipmesh.training.offline_clip import VISION_TOWERS, TrainingRun, train_and_save  # noqa: E402
-from tools.render_blender_shapes import render_set  # noqa: E402
+from tools.render_blender_shapes import TRAINING_RIGS, render_set  # noqa: E402
 
-#: Blender's training set: its rig, views of each of the 54 classes, stored size.
-BLENDER_TRAINING_SET = ("train", 96, 128)
+#: Blender's training sets: views of each of the 54 classes, and the stored size, of every rig.
+BLENDER_SET_VIEWS_PER_CLASS = 96
+BLENDER_SET_SIZE = 128
 #: The held-out sets the models are measured on (tools/render_blender_shapes.py made them).
 EVAL_SETS = (
     f"blender_held_out={ROOT / 'tests/data/blender_held_out.npz'}",
+    f"blender_outdoor={ROOT / 'tests/data/blender_outdoor.npz'}",
     f"blender_default={ROOT / 'tests/data/blender_default.npz'}",
 )
 
 
-def default_rendered_set() -> Path:
-    """The cached Blender training set, rendered first if it is not there yet."""
-    rig, views, size = BLENDER_TRAINING_SET
+def cached_rendered_set(rig: str) -> Path:
+    """The cached Blender training set of ``rig``, rendered first if it is not there yet."""
+    views, size = BLENDER_SET_VIEWS_PER_CLASS, BLENDER_SET_SIZE
     path = cache_root() / "offline-renders" / f"blender-{rig}-{views}x54-{size}px.npz"
     if not path.is_file():
-        logging.info("rendering Blender's training set into %s (once)", path)
+        logging.info("rendering Blender's %s set into %s (once)", rig, path)
         render_set(rig, views, size, path)
     return path
+
+
+def rendered_sets(choices: Sequence[str]) -> tuple[str, ...]:
+    """``--rendered``'s values as files: a training rig's name is its cached set."""
+    if list(choices) == ["none"]:
+        return ()
+    if "none" in choices:
+        raise ValueError("--rendered none cannot be combined with other sets")
+    return tuple(str(cached_rendered_set(c)) if c in TRAINING_RIGS else c for c in choices)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -75,8 +88,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--rendered",
-        default="cache",
-        help="Blender's training set: 'cache' (rendered there once), a file, or 'none'",
+        action="append",
+        default=None,
+        help=(
+            f"a Blender training set: a rig's name ({', '.join(TRAINING_RIGS)}; its set is"
+            " rendered into the cache once), a file, or 'none'; repeat to pool sets"
+            " (default: train)"
+        ),
     )
     parser.add_argument(
         "--rendered-views-per-class",
@@ -126,10 +144,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = _parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    if args.rendered == "cache":
-        args.rendered = str(default_rendered_set())
-    elif args.rendered == "none":
-        args.rendered = None
+    try:
+        args.rendered = rendered_sets(args.rendered or ["train"])
+    except ValueError as error:
+        parser.error(str(error))
     args.eval_sets = tuple(EVAL_SETS if args.eval_sets is None else args.eval_sets)
     if args.init is not None and not Path(args.init).is_dir():
         if not (MODELS_DIR / args.init).is_dir():

@@ -44,6 +44,7 @@ from .offline_renders import (
     draw_rendered,
     jittered,
     load_rendered_set,
+    pooled,
     render_caption_views,
     render_pool,
 )
@@ -242,7 +243,7 @@ def train(
     warmup: int = 100,
     grey_per_shape: int = 2,
     views_per_class: int = 1,
-    rendered: Path | None = None,
+    rendered: Sequence[Path] = (),
     rendered_views_per_class: int = 1,
     vary_rendered: bool = True,
     init: Path | None = None,
@@ -252,9 +253,9 @@ def train(
     """Train one model. Returns (model in eval mode, its open_clip config, a training log).
 
     Each step shows every (shape, colour) class ``views_per_class`` times, the last
-    ``rendered_views_per_class`` of them from the other renderer's set at ``rendered`` (a
-    ``tools/render_blender_shapes.py`` file; None: our renderer's only; each draw varied by
-    ``offline_renders.vary_rendered`` if ``vary_rendered``): images are scored
+    ``rendered_views_per_class`` of them from the other renderer's sets at ``rendered``
+    (``tools/render_blender_shapes.py`` files, pooled; none: our renderer's only; each draw
+    varied by ``offline_renders.vary_rendered`` if ``vary_rendered``): images are scored
     against the classes' captions (image -> text) and each caption against all images, its
     own class's views sharing the target (text -> image). The learning rate warms up over
     ``warmup`` steps, then decays on a cosine. ``init``: a saved model folder to go on
@@ -268,7 +269,7 @@ def train(
     pool = render_pool(views_per_shape, image_size, generator)
     render_s = time.perf_counter() - started
     _logger.info("rendered %d pool views in %.1f s", views_per_shape * len(SHAPES), render_s)
-    other = load_rendered_set(rendered, image_size) if rendered is not None else None
+    other = pooled([load_rendered_set(path, image_size) for path in rendered]) if rendered else None
     other_views = rendered_views_per_class if other is not None else 0
     if not 0 <= other_views < views_per_class:
         raise ValueError(
@@ -473,10 +474,10 @@ def evaluate_folder(
 @dataclass(frozen=True)
 class TrainingRun:
     """One shipped model's training, as ``tools/train_offline_model.py`` takes it (its options
-    have these names and defaults). ``rendered``: another renderer's training set (a
-    ``tools/render_blender_shapes.py`` file; None: our renderer's images only), the source of
-    ``rendered_views_per_class`` of each class's ``views_per_class`` a step, each draw varied
-    (``offline_renders.vary_rendered``) if ``vary_rendered``. ``init``: a saved
+    have these names and defaults). ``rendered``: another renderer's training sets
+    (``tools/render_blender_shapes.py`` files, pooled; none: our renderer's images only), the
+    source of ``rendered_views_per_class`` of each class's ``views_per_class`` a step, each
+    draw varied (``offline_renders.vary_rendered``) if ``vary_rendered``. ``init``: a saved
     model folder to go on training from (None: fresh weights); ``lr`` the peak learning rate
     after ``warmup`` steps. ``eval_views`` fresh views per caption are evaluated after
     training (0: none), from ``eval_seed`` (None: 1000 + ``seed``), and each of ``eval_sets``
@@ -490,7 +491,7 @@ class TrainingRun:
     image_size: int = 64
     tower: str = "resnet"
     views_per_class: int = 3
-    rendered: str | None = None
+    rendered: tuple[str, ...] = ()
     rendered_views_per_class: int = 1
     vary_rendered: bool = True
     init: str | None = None
@@ -520,7 +521,7 @@ def _record(run: TrainingRun, model: torch.nn.Module, log: dict, weights: Path) 
         "views_per_shape": run.views_per_shape,
         "tower": run.tower,
         "views_per_class": run.views_per_class,
-        "rendered": Path(run.rendered).name if run.rendered else None,
+        "rendered": [Path(path).name for path in run.rendered],
         "rendered_views_per_class": run.rendered_views_per_class if run.rendered else 0,
         "vary_rendered": run.vary_rendered if run.rendered else None,
         "lr": run.lr,
@@ -561,7 +562,7 @@ def train_and_save(run: TrainingRun, out: Path) -> dict:
             image_size=run.image_size,
             tower=run.tower,
             views_per_class=run.views_per_class,
-            rendered=Path(run.rendered) if run.rendered else None,
+            rendered=[Path(path) for path in run.rendered],
             rendered_views_per_class=run.rendered_views_per_class,
             vary_rendered=run.vary_rendered,
             init=init,

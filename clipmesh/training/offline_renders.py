@@ -20,7 +20,8 @@ How the training data is made, and why:
   evaluation pose is inside what the models know (as it is for a real CLIP). All with image
   offsets up to 0.25, cosine-sampled lights and ``random_backgrounds`` (made at 4x the input
   size and downsampled, as the optimizer's 512^2 backgrounds reach CLIP).
-- Another renderer's images (``RenderedSet``: Blender's Cycles) are few per class, so each
+- Another renderer's images (``RenderedSet``: Blender's Cycles, one set per rig, ``pooled``
+  to train on several) are few per class, so each
   draw is varied as a photograph or another set-up varies it (``vary_rendered``): mirrored,
   rolled, zoomed and shifted, and its tone curve, contrast and saturation changed, the hue
   never (the colour words are hues and lightnesses).
@@ -60,6 +61,7 @@ __all__ = [
     "jittered",
     "load_rendered_set",
     "normalized_mesh",
+    "pooled",
     "render_caption_views",
     "render_pool",
     "vary_rendered",
@@ -263,6 +265,21 @@ def load_rendered_set(path: Path, size: int | None = None) -> RenderedSet:
     if size is not None and pixels.shape[1] != size:
         pixels = downsample(pixels, size).clamp(0.0, 1.0)
     return RenderedSet(pixels.half(), labels, rig)
+
+
+def pooled(sets: Sequence[RenderedSet]) -> RenderedSet:
+    """One set of the images of ``sets`` (at one size), in their order; its ``rig`` names them
+    all ("train+studio")."""
+    sizes = {tuple(s.images.shape[1:]) for s in sets}
+    if len(sizes) != 1:
+        raise ValueError(f"rendered sets of different image sizes cannot be pooled: {sizes}")
+    if len(sets) == 1:
+        return sets[0]
+    return RenderedSet(
+        torch.cat([s.images for s in sets]),
+        torch.cat([s.labels for s in sets]),
+        "+".join(s.rig for s in sets),
+    )
 
 
 def draw_rendered(
