@@ -10,6 +10,7 @@ class it is labelled with.
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +63,18 @@ def test_the_held_out_rigs_share_no_light_world_floor_or_tone_with_training(rig,
         assert not train[key] & held_out[key], (key, train[key] & held_out[key])
     # And its camera is rolled and never shifted, where training's is shifted and never rolled.
     assert held_out["camera"] == {(True, True)} and train["camera"] == {(False, False)}
+
+
+@pytest.mark.parametrize("rig", HELD_OUT_RIGS)
+def test_the_shipped_held_out_sets_are_their_rigs_own_scenes(rig):
+    """tests/data's sets are what the rig draws today: re-rendering one gives the same scenes."""
+    path = ROOT / "tests" / "data" / f"blender_{rig.replace('-', '_')}.npz"
+    with np.load(path) as data:
+        meta = json.loads(str(data["meta"]))
+    assert meta["rig"] == rig and len(meta["scenes"]) == 108
+    for scene in meta["scenes"]:
+        drawn = shapes_tool.draw_scene(rig, scene["index"], scene["shape"], scene["colour"])
+        assert json.loads(json.dumps(drawn)) == scene
 
 
 def test_the_studio_rig_widens_the_training_rigs_light_floor_and_surfaces():

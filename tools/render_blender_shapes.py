@@ -180,6 +180,40 @@ def _studio_set_up(rng: np.random.Generator) -> dict:
     }
 
 
+def _turntable(
+    rng: np.random.Generator,
+    shape: str,
+    stretch: np.ndarray,
+    roughness: tuple[float, float],
+    fovs: tuple[float, ...],
+    fill: tuple[float, float],
+    elevations: tuple[float, ...],
+    max_roll_deg: float,
+) -> dict:
+    """A held-out rig's object and camera: every sharp shape bevelled and every smooth one
+    subdivided; one of ``fovs`` (degrees) at the distance where the object's radius is a
+    ``fill`` share of the image's half-width, one of ``elevations``, any azimuth, no offset,
+    rolled up to ``max_roll_deg``."""
+    scene = {
+        "stretch": stretch.tolist(),
+        "roughness": float(rng.uniform(*roughness)),
+        "specular": 0.5,
+        "bevel": 0.03 if shape in SHARP_SHAPES else 0.0,
+        "subdivide": shape not in SHARP_SHAPES,
+    }
+    fov = fovs[int(rng.integers(len(fovs)))]
+    share = rng.uniform(*fill)
+    scene["camera"] = {
+        "fov_deg": fov,
+        "distance": float(1.0 / (share * math.tan(math.radians(fov) / 2))),
+        "elevation_deg": float(elevations[int(rng.integers(len(elevations)))]),
+        "azimuth_deg": float(rng.uniform(0.0, 360.0)),
+        "shift": [0.0, 0.0],
+        "roll_deg": float(rng.uniform(-max_roll_deg, max_roll_deg)),
+    }
+    return scene
+
+
 def draw_scene(rig: str, index: int, shape: str, colour: str) -> dict:
     """The random scene of image ``index`` of ``rig``: plain numbers, so it can be logged."""
     rng = np.random.default_rng([RIG_SEEDS[rig], index])
@@ -203,21 +237,11 @@ def draw_scene(rig: str, index: int, shape: str, colour: str) -> dict:
         else:
             scene.update(_train_set_up(rng))
     elif rig == "held-out":
-        scene["stretch"] = stretch.tolist()
-        scene["roughness"] = float(rng.uniform(0.1, 0.5))
-        scene["specular"] = 0.5
-        scene["bevel"] = 0.03 if shape in SHARP_SHAPES else 0.0
-        scene["subdivide"] = shape not in SHARP_SHAPES
-        fov = [39.6, 54.4][int(rng.integers(2))]  # 50 and 35 mm on Blender's 36 mm sensor
-        fill = rng.uniform(0.55, 0.7)  # the object's radius over the image's half-width
-        scene["camera"] = {
-            "fov_deg": fov,
-            "distance": float(1.0 / (fill * math.tan(math.radians(fov) / 2))),
-            "elevation_deg": float([10.0, 25.0, 40.0][int(rng.integers(3))]),
-            "azimuth_deg": float(rng.uniform(0.0, 360.0)),
-            "shift": [0.0, 0.0],
-            "roll_deg": float(rng.uniform(-8.0, 8.0)),
-        }
+        lenses = (39.6, 54.4)  # 50 and 35 mm on Blender's 36 mm sensor
+        elevations = (10.0, 25.0, 40.0)
+        scene.update(
+            _turntable(rng, shape, stretch, (0.1, 0.5), lenses, (0.55, 0.7), elevations, 8.0)
+        )
         key_azimuth = rng.uniform(0, 360)
         scene["lights"] = [
             {
@@ -254,21 +278,11 @@ def draw_scene(rig: str, index: int, shape: str, colour: str) -> dict:
         }[scene["view_transform"]]
         scene["exposure"] = 0.0
     elif rig == "outdoor":
-        scene["stretch"] = stretch.tolist()
-        scene["roughness"] = float(rng.uniform(0.2, 0.7))
-        scene["specular"] = 0.5
-        scene["bevel"] = 0.03 if shape in SHARP_SHAPES else 0.0
-        scene["subdivide"] = shape not in SHARP_SHAPES
-        fov = [23.9, 28.8][int(rng.integers(2))]  # 85 and 70 mm on Blender's 36 mm sensor
-        fill = rng.uniform(0.5, 0.65)
-        scene["camera"] = {
-            "fov_deg": fov,
-            "distance": float(1.0 / (fill * math.tan(math.radians(fov) / 2))),
-            "elevation_deg": float([5.0, 15.0, 30.0][int(rng.integers(3))]),
-            "azimuth_deg": float(rng.uniform(0.0, 360.0)),
-            "shift": [0.0, 0.0],
-            "roll_deg": float(rng.uniform(-5.0, 5.0)),
-        }
+        lenses = (23.9, 28.8)  # 85 and 70 mm
+        elevations = (5.0, 15.0, 30.0)
+        scene.update(
+            _turntable(rng, shape, stretch, (0.2, 0.7), lenses, (0.5, 0.65), elevations, 5.0)
+        )
         scene["lights"] = []  # the sky's sun and the sky light the object
         scene["world"] = {
             "kind": "sky",
