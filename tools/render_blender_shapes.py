@@ -345,8 +345,8 @@ def draw_scene(rig: str, index: int, shape: str, colour: str) -> dict:
 SUN_STRENGTH = 3.0
 LOCAL_POWER_PER_M2 = 3.0 * 4.0 * math.pi
 SPOT_SIZE_DEG = 45.0
-# The Preetham sky's radiance at strength 1 is many times a strength-3 sun's light: scaled down
-# to about as bright an object.
+# The sky's Background strength at a rig strength of 1: Blender's default, under which the
+# Preetham sky lights an object about as brightly as the other rigs' lights do theirs.
 SKY_STRENGTH = 1.0
 
 
