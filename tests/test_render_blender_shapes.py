@@ -1,10 +1,10 @@
 """tools/render_blender_shapes.py: the rigs of Blender's renders of the offline vocabulary.
 
-The held-out rigs must be set-ups the training rigs never draw (its figure in
-docs/OFFLINE_MODEL.md means "another renderer set-up", not "other draws of the same one"); the
-training rig must cover the views every preset shows CLIP; a scene is a function of its index
-alone (so a set is the same whatever the number of rendering processes); and a render shows the
-class it is labelled with.
+The held-out rigs must be set-ups the training rigs never draw (their figures in
+docs/OFFLINE_MODEL.md mean "another renderer set-up", not "other draws of the same one"), and
+tests/data's sets must be what they draw; the training rigs must cover the views every preset
+shows CLIP; a scene is a function of its index alone (so a set is the same whatever the number
+of rendering processes); and a render shows the class it is labelled with.
 """
 
 from __future__ import annotations
