@@ -40,6 +40,8 @@ OTHER_REQUIREMENTS = (
     "scipy==1.17.1",
     "pillow==13.0.0",
     "tqdm==4.70.1",
+    "diffusers==0.42.1",
+    "transformers==5.23.0",
 )
 REQUIREMENTS = TORCH_REQUIREMENTS + OTHER_REQUIREMENTS
 
@@ -53,6 +55,8 @@ IMPORT_NAMES = {
     "scipy": "scipy",
     "pillow": "PIL",
     "tqdm": "tqdm",
+    "diffusers": "diffusers",
+    "transformers": "transformers",
 }
 ENGINE_MODULE = "clipmesh"
 PROBE_MODULES = (*(IMPORT_NAMES[r.split("==")[0]] for r in REQUIREMENTS), ENGINE_MODULE)

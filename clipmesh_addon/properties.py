@@ -54,7 +54,22 @@ def _apply_preset(settings, _context) -> None:
     # the user chose stays chosen.
     settings.use_prior = values["prior_checkpoint"] is not None
     settings.prior_weight = values["prior_weight"]
+    settings.guidance = values["guidance"]
+    settings.diffusion_model = values["diffusion_model"]
+    settings.guidance_scale = values["guidance_scale"]
 
+
+# Config.guidance's values: what scores the views.
+GUIDANCE_ITEMS = [
+    ("clip", "CLIP", "CLIP's similarity to the prompt, images and negatives (the paper's)"),
+    (
+        "sds",
+        "Diffusion (SDS)",
+        "Score distillation from a text-to-image diffusion model (Stable Diffusion): follows "
+        "text closely; text only",
+    ),
+    ("clip+sds", "CLIP + Diffusion", "Both terms"),
+]
 
 DEVICE_ITEMS = [
     ("auto", "Auto", "CUDA, then Apple Metal (MPS), then the CPU"),
@@ -229,6 +244,21 @@ class CLIPMESH_PG_settings(_Guidance, bpy.types.PropertyGroup):
         subtype="FILE_PATH",
     )
     prior_weight: FloatProperty(name="Prior Weight", default=0.33, min=0.0, soft_max=2.0)
+    guidance: EnumProperty(name="Guidance", items=GUIDANCE_ITEMS, default=_DRAFT["guidance"])
+    diffusion_model: StringProperty(
+        name="Diffusion Model",
+        description="sd-1.5, sd-2.1-base, a Hugging Face Hub id of the Stable Diffusion family "
+        "(fetched into the model cache, not in Offline mode) or a local diffusers folder",
+        default=_DRAFT["diffusion_model"],
+    )
+    guidance_scale: FloatProperty(
+        name="Guidance Scale",
+        description="Classifier-free guidance's scale for the diffusion model (DreamFusion's: 100)",
+        default=_DRAFT["guidance_scale"],
+        min=0.0,
+        max=FIELD_RULES["guidance_scale"].high,
+        soft_max=200.0,
+    )
     seed: IntProperty(name="Seed", default=0, min=0)
     device: EnumProperty(name="Device", items=DEVICE_ITEMS, default="auto")
     update_every: IntProperty(

@@ -49,6 +49,10 @@ def config_overrides(settings) -> tuple[str, dict]:
         "device": settings.device,
         "prior_weight": settings.prior_weight if settings.use_prior else 0.0,
         "prior_checkpoint": _prior_checkpoint(settings),
+        "guidance": settings.guidance,
+        # A folder relative to the .blend ("//models/sd") made absolute; a name or hub id as is.
+        "diffusion_model": bpy.path.abspath(settings.diffusion_model.strip()),
+        "guidance_scale": settings.guidance_scale,
     }
     return settings.preset, overrides
 

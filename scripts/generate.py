@@ -69,6 +69,12 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
         )
     parser.add_argument("--scene", type=Path, help="a .blend to open first (plain Python)")
     parser.add_argument("--objects", nargs="*", default=[], help="objects to optimize")
+    parser.add_argument(
+        "--paint",
+        nargs="*",
+        default=[],
+        help="objects whose texture and normal map are made, their mesh kept as it is",
+    )
     parser.add_argument("--frozen", nargs="*", default=[], help="objects that give context")
     parser.add_argument("--out", type=Path, required=True, help="the .blend to write")
     parser.add_argument("--glb", type=Path, help="also export the optimized objects as .glb")
@@ -96,6 +102,8 @@ def parse_args(argv: list[str], presets) -> argparse.Namespace:
     prior.add_argument(
         "--no-prior", action="store_true", help="without the diffusion prior (whatever the preset)"
     )
+    # The engine's guidance options (stdlib only): method, model, scale.
+    _engine_module("cli.guidance_options").add_guidance_options(parser, schedule=False)
     parser.add_argument("--python", help="the worker's Python (default: the preferences')")
     parser.add_argument("--offline", action="store_true", help="never download weights")
     parser.add_argument("--cache-dir", help="where model weights are cached")
@@ -182,6 +190,15 @@ def configure(settings, args: argparse.Namespace, config) -> None:
         settings.prior_checkpoint = "" if published else str(Path(args.prior).resolve())
     if args.no_prior:
         settings.use_prior = False
+    if args.guidance:
+        settings.guidance = args.guidance
+    if args.diffusion_model:
+        folder = Path(args.diffusion_model).expanduser()
+        settings.diffusion_model = (
+            str(folder.resolve()) if folder.is_dir() else args.diffusion_model
+        )
+    if args.guidance_scale is not None:
+        settings.guidance_scale = args.guidance_scale
 
 
 def load_image(path: str, flag: str):
@@ -238,10 +255,12 @@ def set_guidance(settings, args: argparse.Namespace) -> None:
 
 def pick_objects(args: argparse.Namespace) -> list:
     """The objects taking part, their roles set; LookupError naming any that are missing."""
-    missing = [n for n in (*args.objects, *args.frozen) if n not in bpy.data.objects]
+    named = (*args.objects, *args.paint, *args.frozen)
+    missing = [n for n in named if n not in bpy.data.objects]
     if missing:
         raise LookupError(f"no object named {', '.join(map(repr, missing))} in the scene")
-    if not args.objects:
+    painted = [bpy.data.objects[n] for n in args.paint]
+    if not args.objects and not painted:
         bpy.ops.clipmesh.add_template()
         optimized = [bpy.context.view_layer.objects.active]
         optimized[0].location = (0.0, 0.0, 0.0)
@@ -250,9 +269,13 @@ def pick_objects(args: argparse.Namespace) -> list:
     frozen = [bpy.data.objects[n] for n in args.frozen]
     for obj in optimized:
         obj.clipmesh.role = "OPTIMIZE"
+    for obj in painted:
+        obj.clipmesh.role = "OPTIMIZE"
+        obj.clipmesh.train_shape = False
+        obj.clipmesh.train_texture = obj.clipmesh.train_normal = True
     for obj in frozen:
         obj.clipmesh.role = "FROZEN"
-    return optimized + frozen
+    return optimized + painted + frozen
 
 
 def status_printer():

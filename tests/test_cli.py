@@ -158,6 +158,41 @@ def test_generate_writes_a_textured_result_and_resumes(tmp_path):
     assert "# alpha: blended (map_d)" in (out / "sphere.mtl").read_text().splitlines()
 
 
+def test_generate_paints_a_mesh_and_keeps_its_geometry(tmp_path):
+    """--paint: the maps are made, the mesh's vertices, faces and UVs come back as written."""
+    from safetensors.torch import save_file
+    from small_runs import small_run_flags
+    from tiny_clip import TINY_MODEL_NAME, make_tiny_clip
+
+    from clipmesh.__main__ import main
+    from clipmesh.geometry import uv_sphere
+    from clipmesh.io import read_obj
+    from clipmesh.io.obj import write_obj
+
+    model, _ = make_tiny_clip(seed=0)
+    weights = tmp_path / "tiny.safetensors"
+    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(weights))
+    mesh = uv_sphere(12, 8)
+    write_obj(
+        tmp_path / "ball.obj", mesh.vertices, mesh.faces, uvs=mesh.uvs, uv_faces=mesh.uv_faces
+    )
+    out = tmp_path / "run"
+    args = [
+        "generate", "--prompt", "a red ball", "--paint", str(tmp_path / "ball.obj"),
+        "--out", str(out), "--clip", f"{TINY_MODEL_NAME}:{weights}", *small_run_flags(),
+    ]  # fmt: skip
+    assert main(args) == 0
+    given, painted = read_obj(tmp_path / "ball.obj"), read_obj(out / "ball.obj")
+    assert np.array_equal(painted.vertices, given.vertices)
+    assert np.array_equal(painted.loop_vertices, given.loop_vertices)
+    assert np.array_equal(painted.uvs, given.uvs)
+    with Image.open(out / "ball_albedo.png") as picture:
+        assert np.asarray(picture)[..., :3].std() > 0  # painted, not blank
+    assert json.loads((out / "run.json").read_text())["painted"] == [
+        str((tmp_path / "ball.obj").resolve())
+    ]
+
+
 def test_generate_without_the_weights_says_what_to_fetch_once(tmp_path):
     env = {
         **os.environ,
@@ -220,6 +255,27 @@ def test_generate_options_set_the_camera_framing():
     assert config.distance == (2.5, 4.0) and config.fov_deg == (20.0, 45.0)
     assert config.iterations == PRESETS["offline"]["iterations"]  # the rest is the preset's
     assert _generate_args("--fov", "50", "50").fov_deg == (50.0, 50.0)  # one value: MIN = MAX
+
+
+def test_generate_options_choose_and_tune_the_guidance(tmp_path):
+    default = _generate_args()
+    assert (default.guidance, default.diffusion_model, default.view_prompts) == (
+        "clip", "sd-1.5", True,
+    )  # fmt: skip
+    config = _generate_args(
+        "--guidance", "clip+sds", "--diffusion", "sd-2.1-base", "--guidance-scale", "7.5",
+        "--sds-weight", "0.5", "--sds-t-min", "0.05", "--sds-t-max", "0.9",
+        "--sds-t-max-end", "0.3", "--no-view-prompts",
+    )  # fmt: skip
+    assert (config.guidance, config.diffusion_model) == ("clip+sds", "sd-2.1-base")
+    assert (config.guidance_scale, config.sds_weight) == (7.5, 0.5)
+    assert (config.sds_t_min, config.sds_t_max, config.sds_t_max_end) == (0.05, 0.9, 0.3)
+    assert config.view_prompts is False and config.uses_clip and config.uses_sds
+    # A folder is taken whole (the worker may run elsewhere); a hub id as it is.
+    (tmp_path / "model").mkdir()
+    folder = _generate_args("--guidance", "sds", "--diffusion", str(tmp_path / "model"))
+    assert folder.diffusion_model == str((tmp_path / "model").resolve()) and not folder.uses_clip
+    assert _generate_args("--diffusion", "org/model").diffusion_model == "org/model"
 
 
 @pytest.mark.parametrize(

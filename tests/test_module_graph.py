@@ -31,7 +31,7 @@ BLENDER_SIDE = ("__init__.py", "clipmesh_addon/", "operators/")
 # The engine's heavy dependencies (docs/ARCHITECTURE.md, "Layers"): Blender's Python has none
 # of them, so nothing the Blender side imports may import one.
 TORCH_SIDE = {"torch", "torchvision", "open_clip", "huggingface_hub", "safetensors", "scipy",
-              "xatlas", "PIL"}  # fmt: skip
+              "xatlas", "PIL", "diffusers", "transformers"}  # fmt: skip
 # What clipmesh/weights (fetching weights, below the guidance) may import of the project: the
 # process's progress mark, the lazy names, and the shipped CLIP models' names and folders
 # (numpy only), which are names of weights.

@@ -531,7 +531,7 @@ def test_a_failure_with_a_result_sends_the_last_good_state_then_error(
 ):
     _, result = reference
 
-    def failing(scene, config, on_progress=None, guidance=None, prior=None):
+    def failing(scene, config, on_progress=None, guidance=None, prior=None, diffusion=None):
         raise failure(message, result)
 
     monkeypatch.setattr("clipmesh.optim.loop.generate", failing)
@@ -593,7 +593,7 @@ def test_an_unknown_clip_model_is_an_input_error():
 
 
 def test_other_failures_are_internal_errors_with_the_traceback(tiny_model, monkeypatch):
-    def broken(scene, config, on_progress=None, guidance=None, prior=None):
+    def broken(scene, config, on_progress=None, guidance=None, prior=None, diffusion=None):
         raise RuntimeError("a bug in the engine")
 
     monkeypatch.setattr("clipmesh.optim.loop.generate", broken)
@@ -603,3 +603,39 @@ def test_other_failures_are_internal_errors_with_the_traceback(tiny_model, monke
     error = messages[0].fields
     assert error["kind"] == "internal" and "a bug in the engine" in error["message"]
     assert error["traceback"].startswith("Traceback") and "broken" in error["traceback"]
+
+
+def test_a_mixed_scene_by_score_distillation(tmp_path):
+    """An optimized object with a prompt of its own and a mesh painted by its own prompt, both
+    by SDS (a tiny random Stable-Diffusion-architecture model), beside a frozen ground: the
+    ground is never streamed, and the painted mesh comes back with its own vertices, faces
+    and UVs bit for bit, its maps painted."""
+    from tiny_diffusion import RESOLUTION, write_tiny_diffusion
+
+    pytest.importorskip("diffusers")
+    folder = write_tiny_diffusion(tmp_path / "tiny-sd")
+    apple = sphere_object()
+    apple.prompt = "a red apple"
+    box = grid(3, 3, size=2.0)
+    painted = SceneObject(
+        "Box", box.vertices - np.array([0.0, 0.0, 1.0]), box.faces, box.uvs, box.uv_faces,
+        trainable=frozenset({"texture"}), prompt="a wooden box",
+    )  # fmt: skip
+    config = {**TINY, "iterations": 2, "render_res": RESOLUTION}
+    config.update(guidance="sds", diffusion_model=str(folder), progress_every=2)
+    req = StartRequest("a still life", [apple, painted, plane_object()], "draft", config, STREAMING)
+    child = Child(tmp_path)
+    child.start(req)
+    messages = child.rest()
+    assert child.wait() == 0, child.stderr
+    assert messages[-1].type == "done", [m.fields for m in messages if m.type == "error"]
+    progress = next(m for m in messages if m.type == "progress")
+    assert {"sds", "sds:Sphere.001", "sds:Box"} <= set(progress.fields["parts"])
+    topology = decode_topology(next(m for m in messages if m.type == "topology"), 3)
+    assert sorted(topology) == [0, 1]  # the frozen ground is not streamed
+    _, faces, uvs, uv_faces = topology[1]
+    assert np.array_equal(faces, painted.faces) and np.array_equal(uv_faces, painted.uv_faces)
+    assert np.array_equal(uvs, painted.uvs.astype(np.float32))
+    done = {state.index: state for state in decode_update(messages[-1], 3)}
+    assert np.array_equal(done[1].vertices, painted.vertices.astype(np.float32))
+    assert done[1].albedo is not None and np.ptp(done[1].albedo[..., :3]) > 0

@@ -369,7 +369,7 @@ def assert_numerical_error_naming_the_sphere(
 @pytest.mark.usefixtures("no_model")
 @pytest.mark.parametrize("part", ["vertices", "float32 vertices", "albedo", "normal map"])
 def test_a_non_finite_update_is_not_sent(monkeypatch, part):
-    def generate(scene, config, on_progress=None, guidance=None, prior=None):
+    def generate(scene, config, on_progress=None, guidance=None, prior=None, diffusion=None):
         objects = broken_results(part)
         on_progress(Progress(2, 6, 1.0, {}, 0.1, 0.2, lambda: objects))
         raise AssertionError("the worker went on after a non-finite update")
@@ -383,7 +383,7 @@ def test_a_non_finite_update_is_not_sent(monkeypatch, part):
 @pytest.mark.usefixtures("no_model")
 @pytest.mark.parametrize("part", ["vertices", "float32 vertices", "albedo", "normal map"])
 def test_a_non_finite_result_is_not_sent(monkeypatch, part):
-    def generate(scene, config, on_progress=None, guidance=None, prior=None):
+    def generate(scene, config, on_progress=None, guidance=None, prior=None, diffusion=None):
         return Result(broken_results(part), [1.0] * 6, 6)
 
     monkeypatch.setattr("clipmesh.optim.loop.generate", generate)
@@ -394,7 +394,7 @@ def test_a_non_finite_result_is_not_sent(monkeypatch, part):
 
 @pytest.mark.usefixtures("no_model")
 def test_a_non_finite_last_good_state_is_not_sent(monkeypatch):
-    def generate(scene, config, on_progress=None, guidance=None, prior=None):
+    def generate(scene, config, on_progress=None, guidance=None, prior=None, diffusion=None):
         raise NumericalError("3 non-finite steps in a row", Result(broken_results("albedo"), [], 4))
 
     monkeypatch.setattr("clipmesh.optim.loop.generate", generate)
@@ -407,7 +407,7 @@ def test_a_non_finite_last_good_state_is_not_sent(monkeypatch):
 def test_a_finite_state_is_sent_as_it_was(monkeypatch):
     """The guard changes nothing else: the same run with finite values ends in ``done``."""
 
-    def generate(scene, config, on_progress=None, guidance=None, prior=None):
+    def generate(scene, config, on_progress=None, guidance=None, prior=None, diffusion=None):
         objects = [object_result("Sphere.001"), object_result("Ground")]
         on_progress(Progress(2, 6, 1.0, {}, 0.1, 0.2, lambda: objects))
         return Result(objects, [1.0] * 6, 6)

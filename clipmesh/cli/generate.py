@@ -25,9 +25,10 @@ from ..io.alpha import ALPHA_OPTIONS
 from ..io.export import write_json, write_objects, write_preview_grid
 from ..io.images import image_target
 from ..optim.config import PRESETS, Config, parse_clip_spec, preset
-from ..scene import Scene, SceneObject, template_sphere
+from ..scene import TRAINABLE, Scene, SceneObject, template_sphere
 from ..targets import Target, parse_weighted
 from ..weights.names import PUBLISHED_PRIORS
+from .guidance_options import SCHEDULE_FIELDS, add_guidance_options
 from .ranges import RANGE_OPTIONS, add_range_options
 
 log = logging.getLogger("clipmesh")
@@ -92,6 +93,14 @@ def add_parser(subparsers) -> None:
         help="an .obj to optimize (repeatable; default: the template sphere)",
     )
     parser.add_argument(
+        "--paint",
+        type=Path,
+        action="append",
+        default=[],
+        help="an .obj whose texture and normal map are made from the prompt, its vertices, "
+        "faces and UVs kept (repeatable)",
+    )
+    parser.add_argument(
         "--frozen",
         type=Path,
         action="append",
@@ -129,6 +138,7 @@ def add_parser(subparsers) -> None:
         help="never download weights: only cached and local ones (sets HF_HUB_OFFLINE=1)",
     )
     add_prior_options(parser)
+    add_guidance_options(parser)
     for flag in ABLATION_FLAGS:
         parser.add_argument(
             "--" + flag.replace("_", "-"),
@@ -165,10 +175,14 @@ def add_prior_options(parser: argparse.ArgumentParser) -> None:
     )
 
 
+#: The guidance options ``config_from_args`` copies into the config as they are.
+GUIDANCE_FIELDS = ("guidance", "guidance_scale", *SCHEDULE_FIELDS)
+
+
 def config_from_args(args: argparse.Namespace) -> Config:
     overrides = {}
     names = (*INT_OPTIONS, *(field for _, field, _, _ in RANGE_OPTIONS), "device")
-    for name in (*names, "prior_checkpoint", "prior_model", "prior_steps"):
+    for name in (*names, "prior_checkpoint", "prior_model", "prior_steps", *GUIDANCE_FIELDS):
         # Fronts that share these arguments need not offer every one (eval run: no framing).
         if getattr(args, name, None) is not None:
             overrides[name] = getattr(args, name)
@@ -177,6 +191,13 @@ def config_from_args(args: argparse.Namespace) -> Config:
         overrides["prior_checkpoint"] = str(Path(prior).resolve())
     if getattr(args, "no_prior", False):
         overrides["prior_checkpoint"] = None
+    model = getattr(args, "diffusion_model", None)
+    if model is not None:
+        # A folder is found wherever the run goes on; a name or hub id stays as it is.
+        folder = Path(model).expanduser()
+        overrides["diffusion_model"] = str(folder.resolve()) if folder.is_dir() else model
+    if getattr(args, "no_view_prompts", False):
+        overrides["view_prompts"] = False
     if args.clip:
         models = []
         for spec in args.clip:
@@ -188,7 +209,11 @@ def config_from_args(args: argparse.Namespace) -> Config:
     return preset(args.preset, **overrides)
 
 
-def _load_object(path: Path, frozen: bool) -> SceneObject:
+#: What trains on the command line's meshes: --mesh, --paint, --frozen.
+OPTIMIZED, PAINTED, FROZEN = TRAINABLE, frozenset({"texture", "normal_map"}), frozenset()
+
+
+def _load_object(path: Path, trainable: frozenset[str]) -> SceneObject:
     mesh = read_obj(path)
     tris = triangulate_loops(mesh.loop_vertices, mesh.loop_totals, mesh.vertices)
     uv_faces = None if mesh.loop_uvs is None else mesh.loop_uvs[tris.corners]
@@ -198,7 +223,7 @@ def _load_object(path: Path, frozen: bool) -> SceneObject:
         tris.faces,
         mesh.uvs,
         uv_faces,
-        trainable=frozenset() if frozen else frozenset({"vertices", "texture", "normal_map"}),
+        trainable=trainable,
     )
 
 
@@ -208,11 +233,15 @@ def build_scene(
     frozen: list[Path],
     images: Sequence[Target] = (),
     negatives: Sequence[Target] = (),
+    painted: Sequence[Path] = (),
 ) -> Scene:
-    """The scene of a command line: the meshes (or the template sphere) and frozen context,
-    scored against the prompt, the reference images and the negatives."""
-    objects = [_load_object(p, False) for p in meshes] or [template_sphere()]
-    objects += [_load_object(p, True) for p in frozen]
+    """The scene of a command line: the meshes (or, with neither meshes nor painted ones, the
+    template sphere), the painted meshes (maps only) and frozen context, scored against the
+    prompt, the reference images and the negatives."""
+    objects = [_load_object(p, OPTIMIZED) for p in meshes]
+    objects += [_load_object(p, PAINTED) for p in painted]
+    objects = objects or [template_sphere()]
+    objects += [_load_object(p, FROZEN) for p in frozen]
     names = [o.name for o in objects]
     for i, obj in enumerate(objects):  # file stems may repeat: make names unique
         if names.count(obj.name) > 1:
@@ -271,6 +300,7 @@ def run(args: argparse.Namespace) -> int:
         out = args.resume
         saved = _read_run(out)
         prompt, meshes, frozen = saved["prompt"], saved["meshes"], saved["frozen"]
+        painted = saved.get("painted", [])
         config = Config.from_dict(saved["config"])
         # Run files written before --alpha or --image existed: the defaults.
         alpha = args.alpha or saved.get("alpha", "auto")
@@ -280,6 +310,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
         out, prompt = args.out, args.prompt or ""
         meshes = [str(p.resolve()) for p in args.mesh]
+        painted = [str(p.resolve()) for p in args.paint]
         frozen = [str(p.resolve()) for p in args.frozen]
         config = config_from_args(args)
         alpha = args.alpha or "auto"
@@ -297,6 +328,7 @@ def run(args: argparse.Namespace) -> int:
             {
                 "prompt": prompt,
                 "meshes": meshes,
+                "painted": painted,
                 "frozen": frozen,
                 "targets": specs,
                 "config": config.to_dict(),
@@ -304,7 +336,12 @@ def run(args: argparse.Namespace) -> int:
             },
         )
     scene = build_scene(
-        prompt, [Path(p) for p in meshes], [Path(p) for p in frozen], images, negatives
+        prompt,
+        [Path(p) for p in meshes],
+        [Path(p) for p in frozen],
+        images,
+        negatives,
+        painted=[Path(p) for p in painted],
     )
     write_json(out / "config.json", {"prompt": prompt, "targets": specs, **config.to_dict()})
 
@@ -334,7 +371,8 @@ def run(args: argparse.Namespace) -> int:
     except OfflineError as error:
         log.error(
             "error: %s\nOn the command line, a local weights file is --clip NAME:/path/to/file "
-            "(CLIP) or --prior /path/to/file (the diffusion prior).",
+            "(CLIP), --prior /path/to/file (the diffusion prior) or --diffusion /path/to/folder "
+            "(score distillation).",
             error,
         )
         return 2

@@ -9,15 +9,20 @@ fetched) are ``clipmesh.weights``' (fetching weights is not guidance), offered h
 ``DiffusionPrior`` (``prior``) samples CLIP image embeddings from text embeddings, and
 ``PriorTargets`` (``prior_targets``) turns it into the optimizer's prior-loss targets.
 ``shipped`` names the project's own offline CLIP models and their vocabulary.
+``ScoreDistillation`` (``sds``) is the score distillation loss of a text-to-image diffusion
+model, ``DiffusersModel`` and ``load_diffusion_model`` (``diffusion``) such a model from a
+diffusers folder.
 
 The names below are imported on first use: ``clip``, ``prior`` and ``prior_targets`` need
-torch and open_clip, while ``shipped`` does not, and importing it must not pull them in.
+torch and open_clip (``diffusion`` diffusers and transformers too), while ``shipped`` does
+not, and importing it must not pull them in.
 """
 
 from ..lazy import lazy_attributes
 
 __all__ = [
     "ClipGuidance",
+    "DiffusersModel",
     "DiffusionPrior",
     "ModelEntry",
     "ModelSpec",
@@ -25,8 +30,10 @@ __all__ = [
     "OfflineError",
     "PriorConfig",
     "PriorTargets",
+    "ScoreDistillation",
     "Tokenizer",
     "embed_objective",
+    "load_diffusion_model",
     "load_model",
     "resolve_weights",
 ]
@@ -45,6 +52,9 @@ _LAZY = {
     "DiffusionPrior": "prior",
     "PriorConfig": "prior",
     "PriorTargets": "prior_targets",
+    "ScoreDistillation": "sds",
+    "DiffusersModel": "diffusion",
+    "load_diffusion_model": "diffusion",
 }
 
 

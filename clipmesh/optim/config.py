@@ -151,6 +151,22 @@ class Config:
     prior_steps: int | None = None
     prior_cond_scale: float = 1.0
 
+    # Which guidance drives the run: "clip" (the paper's), "sds" (score distillation from a
+    # text-to-image diffusion model, clipmesh/guidance/sds.py) or "clip+sds", each term at its
+    # weight (clip_weight, sds_weight). diffusion_model: a published name (weights/names.py),
+    # a Hugging Face Hub id of the Stable Diffusion family or a local diffusers folder. The
+    # schedule is threestudio's (docs/GUIDANCE.md): t ~ U[sds_t_min, upper] of the model's
+    # steps, the upper end falling from sds_t_max to sds_t_max_end over the run.
+    guidance: str = "clip"
+    sds_weight: float = 1.0
+    diffusion_model: str = "sd-1.5"
+    guidance_scale: float = 100.0
+    sds_t_min: float = 0.02
+    sds_t_max: float = 0.98
+    sds_t_max_end: float = 0.5
+    sds_weighting: str = "sds"
+    view_prompts: bool = True  # ", front view", ... by each view's azimuth and elevation
+
     # Ablation switches (the paper's Table 2); all on for the full method.
     limit_surface: bool = True  # off: render the control mesh itself
     backgrounds: bool = True  # off: a plain white background
@@ -180,6 +196,21 @@ class Config:
         self.fov_deg = _range("fov_deg", self.fov_deg, 0.0, 179.0)
         self.distance = _range("distance", self.distance, 0.0, 1e3)
         self.clip_models = _clip_models(self.clip_models)
+        if not self.sds_t_min <= min(self.sds_t_max, self.sds_t_max_end):
+            raise ValueError(
+                f"sds_t_min ({self.sds_t_min:g}) must be at most sds_t_max "
+                f"({self.sds_t_max:g}) and sds_t_max_end ({self.sds_t_max_end:g})"
+            )
+
+    @property
+    def uses_clip(self) -> bool:
+        """Whether CLIP scores the views (``guidance`` "clip" or "clip+sds")."""
+        return "clip" in self.guidance.split("+")
+
+    @property
+    def uses_sds(self) -> bool:
+        """Whether a diffusion model scores the views (``guidance`` "sds" or "clip+sds")."""
+        return "sds" in self.guidance.split("+")
 
     def to_dict(self) -> dict:
         """JSON-ready copy (tuples become lists)."""
@@ -275,6 +306,16 @@ FIELD_RULES: dict[str, Number | Choice | Switch] = {
     "prior_model": Choice(max_length=256),
     "prior_steps": Number(int, 1, 1000, optional=True),
     "prior_cond_scale": Number(float, 0.0, 100.0),
+    "guidance": Choice(("clip", "sds", "clip+sds")),
+    "sds_weight": Number(float, 0.0, 1e3),
+    "diffusion_model": Choice(max_length=4096),
+    "guidance_scale": Number(float, 0.0, 1e3),
+    "sds_t_min": Number(float, 0.0, 1.0),
+    "sds_t_max": Number(float, 0.0, 1.0),
+    "sds_t_max_end": Number(float, 0.0, 1.0),
+    # clipmesh.guidance.sds.WEIGHTINGS, spelled out here (no torch on the Blender side).
+    "sds_weighting": Choice(("sds", "uniform", "fantasia3d")),
+    "view_prompts": Switch(),
     "limit_surface": Switch(),
     "backgrounds": Switch(),
     "background_style": Choice(("reference", "contrast")),

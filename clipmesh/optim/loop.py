@@ -3,7 +3,8 @@
 One iteration: sample B views of the scene (cameras, lights, backgrounds, image offsets, half
 of them untextured early on), render them, score them under CLIP against the prompt, the
 reference images and the negatives (``guidance.objective``; and each object's own targets on
-views framed on it), add the Laplacian of the control meshes with its
+views framed on it) and, with ``config.guidance`` "sds" or "clip+sds", by score distillation
+from a diffusion model (``guidance.sds``), add the Laplacian of the control meshes with its
 decaying weight (and the prior loss when a prior is configured), step Adam with the decaying
 learning rate, clamp the maps. A non-finite loss or parameter restores the last good state and
 halves the learning rate; three in a row stop the run with :class:`NumericalError`, which
@@ -34,6 +35,7 @@ from ..render.camera import (
     reposition_shifts,
     sample_cameras,
     shift_cameras,
+    view_angles,
 )
 from ..render.renderer import render
 from ..render.tangents import tangent_groups
@@ -52,7 +54,9 @@ __all__ = [
     "ObjectResult",
     "Progress",
     "Result",
+    "check_guidance",
     "generate",
+    "load_diffusion",
     "load_guidance",
     "load_prior",
     "pick_device",
@@ -148,6 +152,30 @@ def load_guidance(config: Config):
     return ClipGuidance(specs, device=pick_device(config.device))
 
 
+def load_diffusion(config: Config, device: torch.device | None = None):
+    """The ``ScoreDistillation`` of ``config.diffusion_model`` with the config's schedule, on
+    ``device`` (None: the config's). Raises ``OfflineError`` when a hub model is neither
+    cached nor fetchable, ``FileNotFoundError`` for a folder that is not there, ``ImportError``
+    (with what to install) without diffusers."""
+    from ..guidance.diffusion import diffusers_missing, load_diffusion_model
+    from ..guidance.sds import ScoreDistillation
+    from ..weights.diffusion_models import resolve_diffusion_model
+
+    missing = diffusers_missing()
+    if missing is not None:
+        raise ImportError(f"diffusion guidance needs diffusers: {missing}")
+    folder = resolve_diffusion_model(config.diffusion_model)
+    model = load_diffusion_model(folder, device or pick_device(config.device))
+    return ScoreDistillation(
+        model,
+        guidance_scale=config.guidance_scale,
+        t_min=config.sds_t_min,
+        t_max=(config.sds_t_max, config.sds_t_max_end),
+        weighting=config.sds_weighting,
+        view_prompts=config.view_prompts,
+    )
+
+
 @dataclass
 class _Run:
     """Everything that changes during a run (and goes into checkpoints)."""
@@ -166,6 +194,7 @@ def generate(
     on_progress: Callable[[Progress], bool | None] | None = None,
     guidance=None,
     prior: Callable[[str], Sequence[torch.Tensor]] | None = None,
+    diffusion=None,
     checkpoint_dir: str | Path | None = None,
     resume: bool = False,
 ) -> Result:
@@ -179,8 +208,11 @@ def generate(
         guidance: a ``ClipGuidance``; by default one is loaded for ``config.clip_models``.
         prior: prompt -> per-model target image embeddings, sampled once (the diffusion
             prior, e.g. ``guidance.PriorTargets``); without it, ``config.prior_checkpoint``
-            loads one. The prior loss is active when either is given and
-            ``config.prior_weight`` > 0.
+            loads one. The prior loss is active when either is given,
+            ``config.prior_weight`` > 0 and CLIP guides the run (the prior's targets are CLIP
+            embeddings).
+        diffusion: a ``ScoreDistillation`` for ``config.guidance`` "sds" or "clip+sds"; by
+            default one is loaded for ``config.diffusion_model``.
         checkpoint_dir: where ``checkpoint.pt`` is written every ``config.checkpoint_every``
             iterations (atomically); with ``resume``, the run continues from it.
 
@@ -189,14 +221,35 @@ def generate(
         becomes numerically unstable.
     """
     device = pick_device(config.device)
-    prior_active = config.prior_weight > 0 and (prior is not None or config.prior_checkpoint)
-    if config.clip_weight <= 0 and not prior_active:
-        raise ValueError("clip_weight is 0 and there is no prior loss: nothing guides the run")
+    prior_active = check_guidance(scene, config, prior_given=prior is not None)
     with _deterministic(config.deterministic, device):
         return _generate(
-            scene, config, device, prior_active, on_progress, guidance, prior, checkpoint_dir,
-            resume,
+            scene, config, device, prior_active, on_progress, guidance, prior, diffusion,
+            checkpoint_dir, resume,
         )  # fmt: skip
+
+
+def check_guidance(scene: Scene, config: Config, prior_given: bool = False) -> bool:
+    """Whether the prior's term is on (``prior_given``: a prior is passed to ``generate``);
+    ValueError, before anything loads, when no term guides the run or score distillation has
+    no text to follow. The prior's targets are CLIP embeddings: without CLIP it is off."""
+    wanted = config.prior_weight > 0 and (prior_given or bool(config.prior_checkpoint))
+    prior_active = wanted and config.uses_clip
+    if wanted and not prior_active:
+        log.info("guidance %r: the diffusion prior (a CLIP-space term) is off", config.guidance)
+    clip_terms = config.uses_clip and (config.clip_weight > 0 or prior_active)
+    if config.uses_sds and config.sds_weight <= 0:
+        raise ValueError(f"guidance {config.guidance!r} with sds_weight 0: set its weight")
+    if not (clip_terms or config.uses_sds):
+        raise ValueError("clip_weight is 0 and there is no prior loss: nothing guides the run")
+    if config.uses_sds:
+        texts = [p for _, (p, _) in _sds_prompts(scene).items()]
+        if not all(texts):
+            raise ValueError(
+                "score distillation follows text: every view set needs a prompt (the scene's, "
+                "or an object's own); reference images guide CLIP only"
+            )
+    return prior_active
 
 
 @contextlib.contextmanager
@@ -238,11 +291,14 @@ def _generate(
     on_progress: Callable[[Progress], bool | None] | None,
     guidance,
     prior: Callable[[str], Sequence[torch.Tensor]] | None,
+    diffusion,
     checkpoint_dir: str | Path | None,
     resume: bool,
 ) -> Result:
     """``generate`` once the device is picked and determinism is set."""
-    loop = _Loop.start(scene, config, device, prior_active, guidance, prior, checkpoint_dir, resume)
+    loop = _Loop.start(
+        scene, config, device, prior_active, guidance, prior, checkpoint_dir, resume, diffusion
+    )
     out_of_memory = False
     try:
         while loop.run.iteration < config.iterations:
@@ -291,11 +347,14 @@ class _Loop:
         prior: Callable[[str], Sequence[torch.Tensor]] | None,
         checkpoint_dir: str | Path | None,
         resume: bool,
+        diffusion=None,
     ) -> _Loop:
         """The parameters, the optimizer and the context of a run (resumed from
-        ``checkpoint_dir`` with ``resume``)."""
-        if guidance is None:
+        ``checkpoint_dir`` with ``resume``); ``diffusion`` as for ``generate``."""
+        if guidance is None and config.uses_clip:
             guidance = load_guidance(config)
+        if diffusion is None and config.uses_sds:
+            diffusion = load_diffusion(config, device)
         liveness.mark(liveness.PREPARING)
         rng = np.random.default_rng(config.seed)
         generator = torch.Generator().manual_seed(config.seed)
@@ -309,12 +368,17 @@ class _Loop:
             log.info("resumed from %s at iteration %d", checkpoint, run.iteration)
         liveness.mark(liveness.PREPARING)
         centre, radius = scene.bounding_sphere()
-        # Without the high-resolution step (an ablation), views render at CLIP's input size.
-        res = config.render_res if config.high_res else max(guidance.input_sizes)
+        # Without the high-resolution step (an ablation), views render at the guidance's input
+        # size.
+        sizes = [*guidance.input_sizes] if config.uses_clip else []
+        sizes += [diffusion.model.resolution] if config.uses_sds else []
+        res = config.render_res if config.high_res else max(sizes)
         ctx = _Context(
             scene, states, config, guidance, generator, device, res, centre, radius,
             _prior_targets(scene, config, guidance, device, prior) if prior_active else {},
-            _objectives(scene, config, guidance) if config.clip_weight else {},
+            _objectives(scene, config, guidance) if config.uses_clip and config.clip_weight else {},
+            diffusion if config.uses_sds else None,
+            _sds_prompts(scene) if config.uses_sds else {},
             noise_generator=None if device.type == "cpu" else torch.Generator(device=device),
         )  # fmt: skip
         good = _snapshot(params, optimizer)
@@ -475,6 +539,22 @@ def _objectives(scene: Scene, config: Config, guidance) -> dict[str | None, Obje
     return objectives
 
 
+def _sds_prompts(scene: Scene) -> dict[str | None, tuple[str, str]]:
+    """(prompt, negative prompt) of each view set score distillation scores, keyed as
+    ``_objectives``: an object with targets of its own has its prompt (else the scene's) and
+    its own text negatives; the negatives' texts, joined, are the unconditional branch's
+    prompt ("" for none). Image targets guide CLIP only."""
+
+    def negative(targets) -> str:
+        return ", ".join(t.text for t in targets if t.text)
+
+    prompts = {None: (scene.prompt, negative(scene.negatives))}
+    for obj in scene.objects:
+        if obj.has_own_targets:
+            prompts[obj.name] = (obj.prompt or scene.prompt, negative(obj.negatives))
+    return prompts
+
+
 @dataclass
 class _Context:
     """What stays fixed during a run and every iteration needs."""
@@ -491,6 +571,10 @@ class _Context:
     prior_targets: dict[str, list[torch.Tensor]]
     # None -> the scene's views; an object's name -> its framed views (``_objectives``).
     objectives: dict[str | None, Objective]
+    # Score distillation (a ``ScoreDistillation``), and (prompt, negative prompt) of each
+    # view set, keyed as ``objectives`` (``_sds_prompts``); None and {} without it.
+    diffusion: object
+    sds_prompts: dict[str | None, tuple[str, str]]
     # Off the CPU, the backgrounds' white noise is drawn on the device (a [k,3,H,W] draw on the
     # host, and its copy, would cost more than the render), reseeded from ``generator`` for
     # every batch, so runs still resume exactly from the CPU generator's state.
@@ -511,16 +595,23 @@ def _losses(ctx: _Context, mesh, it: int, laplacian: float) -> dict[str, torch.T
 
     parts = {}
 
-    def score(images: torch.Tensor, name: str | None, prompt: str | None) -> None:
+    def score(views: tuple[torch.Tensor, Cameras], name: str | None, prompt: str | None) -> None:
         """The CLIP term (``ctx.objectives[name]``) and the prior's (``prompt``'s targets) of
-        one batch of views [n,res,res,3], both scored on one encoding of it: half the
-        encoder's compute and activation memory of one encoding a term, and the two terms'
-        gradients meet in its one graph."""
-        clip, prior = bool(config.clip_weight), prompt in prior_targets
+        one batch of views (images [n,res,res,3], their CPU cameras), both scored on one
+        encoding of it: half the encoder's compute and activation memory of one encoding a term, and
+        the two terms' gradients meet in its one graph; and the score distillation term."""
+        images, cameras = views
+        suffix = "" if name is None else f":{name}"
+        if ctx.diffusion is not None:
+            text, negative = ctx.sds_prompts[name]
+            parts["sds" + suffix] = config.sds_weight * ctx.diffusion.loss(
+                images, text, negative, view_angles(cameras), it / max(config.iterations, 1),
+                ctx.generator,
+            )  # fmt: skip
+        clip, prior = name in ctx.objectives, prompt in prior_targets
         if not (clip or prior):
             return
         embeddings = guidance.encode_images(images)
-        suffix = "" if name is None else f":{name}"
         if clip:
             parts["clip" + suffix] = config.clip_weight * guidance.loss(
                 images, objective=ctx.objectives[name], image_embeddings=embeddings
@@ -579,12 +670,15 @@ def training_cameras(
     return cameras, light_directions(cameras, generator, centre_t)
 
 
-def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> torch.Tensor:
-    """Render n augmented views framed on (centre, radius): [n,res,res,3]. All randomness
-    comes from the run's generator (on the CPU), so runs are reproducible and resumable."""
+def _render_views(
+    ctx: _Context, mesh, centre, radius, n: int, early: bool
+) -> tuple[torch.Tensor, Cameras]:
+    """Render n augmented views framed on (centre, radius): [n,res,res,3], and their cameras
+    as drawn, on the CPU (reading them there costs the device no sync). All randomness comes
+    from the run's generator (on the CPU), so runs are reproducible and resumable."""
     config, generator, device, res = ctx.config, ctx.generator, ctx.device, ctx.res
-    cameras, lights = training_cameras(config, n, generator, centre, radius)
-    cameras, lights = cameras.to(device), lights.to(device)
+    drawn, lights = training_cameras(config, n, generator, centre, radius)
+    cameras, lights = drawn.to(device), lights.to(device)
     if config.backgrounds:
         noise = ctx.noise_generator
         if noise is not None:
@@ -603,7 +697,7 @@ def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> t
     textured = None
     if early:
         textured = torch.arange(n, device=device) < n // 2  # the reference's first half textured
-    return render(
+    image = render(
         mesh,
         cameras,
         res,
@@ -614,6 +708,7 @@ def _render_views(ctx: _Context, mesh, centre, radius, n: int, early: bool) -> t
         filter=config.texture_filter,
         ambient=config.ambient,
     ).image
+    return image, drawn
 
 
 def load_prior(config: Config, guidance, device: torch.device | None = None):

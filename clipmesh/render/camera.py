@@ -45,6 +45,7 @@ __all__ = [
     "sample_cameras",
     "shift_cameras",
     "transform",
+    "view_angles",
 ]
 
 # A right vector |forward x up| shorter than this (unit vectors: the sine of the angle between
@@ -490,3 +491,15 @@ def apply_image_offsets(clip: torch.Tensor, offsets: torch.Tensor) -> torch.Tens
     """
     shift = offsets[:, None, :] * clip[..., 3:4]
     return torch.cat([clip[..., :2] + shift, clip[..., 2:]], dim=-1)
+
+
+def view_angles(cameras: Cameras) -> tuple[torch.Tensor, torch.Tensor]:
+    """(azimuth, elevation) in degrees [B] of each camera seen from its target, as
+    :func:`orbit_eye` measures them (azimuth 0 the front, -Y; elevation 90 straight above);
+    the inverse of ``orbit_eye`` for cameras built with a target."""
+    if cameras.target is None:
+        raise ValueError("view_angles needs cameras with a target")
+    x, y, z = (cameras.eye - cameras.target).double().unbind(-1)
+    azimuth = torch.rad2deg(torch.atan2(x, -y))
+    elevation = torch.rad2deg(torch.atan2(z, torch.hypot(x, y)))
+    return azimuth, elevation

@@ -1,4 +1,6 @@
-"""``python -m clipmesh.training prior``: train a diffusion prior on paired CLIP embeddings.
+"""``python -m clipmesh.training prior``: train a diffusion prior on paired CLIP embeddings;
+``python -m clipmesh.training diffusion``: train the offline text-to-image diffusion model
+(docs/OFFLINE_MODEL.md, "The offline diffusion model") into a diffusers folder.
 
 Errors in the input (missing files, mismatched rows or widths, a --resume without a checkpoint
 or with one of another run) are reported in one line and exit with status 2, no traceback. On
@@ -54,7 +56,36 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("--seed", type=int, default=defaults.seed)
     train.add_argument("--device", default=defaults.device, help="torch device (default cpu)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _diffusion_parser(sub)
     return parser
+
+
+def _diffusion_parser(sub) -> None:
+    from .offline_diffusion import DiffusionTraining
+
+    defaults = DiffusionTraining()
+    diffusion = sub.add_parser(
+        "diffusion",
+        help="train the offline diffusion model",
+        description="Train the offline text-to-image diffusion model into OUT (diffusers "
+        "layout), then sample every caption and judge the samples with offline-shapes-eval.",
+    )
+    diffusion.add_argument("--out", type=Path, required=True, help="output folder")
+    for name in ("seed", "steps", "batch", "warmup", "views_per_shape", "log_every"):
+        diffusion.add_argument(
+            "--" + name.replace("_", "-"), type=int, default=getattr(defaults, name)
+        )
+    for name in ("lr", "rendered_fraction"):
+        diffusion.add_argument(
+            "--" + name.replace("_", "-"), type=float, default=getattr(defaults, name)
+        )
+    diffusion.add_argument(
+        "--threads", type=int, default=1, help="torch threads (the result depends on it)"
+    )
+    diffusion.add_argument(
+        "--rendered", action="append", default=[], type=Path, metavar="FILE",
+        help="a Blender set of tools/render_blender_shapes.py (repeatable)",
+    )  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -65,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
         format="%(levelname)s %(name)s: %(message)s",
         stream=sys.stderr,
     )
+    if args.command == "diffusion":
+        return _train_diffusion(args)
     # Every TrainSettings field has its option of the same name.
     settings = TrainSettings(**{f.name: getattr(args, f.name) for f in fields(TrainSettings)})
     try:
@@ -85,6 +118,27 @@ def main(argv: list[str] | None = None) -> int:
         log.error("%s", error)
         return 2
     sys.stdout.write(json.dumps(result.summary()) + "\n")
+    return 0
+
+
+def _train_diffusion(args: argparse.Namespace) -> int:
+    import torch
+
+    from .offline_diffusion import DiffusionTraining, train_and_save
+
+    missing = [p for p in args.rendered if not p.is_file()]
+    if missing:
+        log.error("no rendered set at %s (make one with tools/render_blender_shapes.py)", missing)
+        return 2
+    names = [f.name for f in fields(DiffusionTraining) if f.name != "rendered"]
+    settings = DiffusionTraining(
+        **{name: getattr(args, name) for name in names},
+        rendered=tuple(str(p.resolve()) for p in args.rendered),
+    )
+    torch.set_num_threads(args.threads)
+    torch.use_deterministic_algorithms(True)
+    record = train_and_save(settings, args.out)
+    sys.stdout.write(json.dumps(record["figures"]) + "\n")
     return 0
 
 

@@ -30,7 +30,7 @@ How the training data is made, and why:
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -48,6 +48,7 @@ from ..render.camera import (
     image_offsets,
     light_directions,
     sample_cameras,
+    view_angles,
 )
 from ..render.renderer import RenderMesh, render
 
@@ -158,19 +159,26 @@ def _backgrounds(n: int, size: int, generator: torch.Generator) -> torch.Tensor:
 @dataclass
 class ShadingPool:
     """Per shape, renders of white opaque meshes on black: shading ``S`` [N,s,s,1] and
-    coverage ``A`` [N,s,s,1] (float16, at the model's input size)."""
+    coverage ``A`` [N,s,s,1] (float16, at the model's input size), and each view's camera
+    angles [N,2] (azimuth, elevation in degrees, ``render.camera.view_angles``)."""
 
     shading: dict[str, torch.Tensor]
     coverage: dict[str, torch.Tensor]
+    angles: dict[str, torch.Tensor]
 
 
 def _render_chunk(
-    mesh: TriangleMesh, stretch: torch.Tensor, n: int, size: int, generator: torch.Generator
-) -> tuple[torch.Tensor, torch.Tensor]:
+    mesh: TriangleMesh,
+    stretch: torch.Tensor,
+    n: int,
+    size: int,
+    generator: torch.Generator,
+    views: Callable[[int, torch.Generator], Cameras],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Shading and coverage [n,size,size,1] of ``mesh`` stretched per axis, rendered at twice
-    ``size`` from n training views and downsampled."""
+    ``size`` from n cameras of ``views`` and downsampled, and the views' angles [n,2]."""
     res = 2 * size
-    cameras = training_cameras(n, generator)
+    cameras = views(n, generator)
     lights = light_directions(cameras, generator)
     offsets = image_offsets(n, generator, MAX_OFFSET)
     with torch.no_grad():
@@ -184,19 +192,26 @@ def _render_chunk(
             offsets=offsets,
         )
     shading = downsample(out.image[..., :1], size).half()
-    return shading, downsample(out.alpha, size).clamp(0, 1).half()
+    angles = torch.stack(view_angles(cameras), dim=1).float()
+    return shading, downsample(out.alpha, size).clamp(0, 1).half(), angles
 
 
-def render_pool(views_per_shape: int, size: int, generator: torch.Generator) -> ShadingPool:
-    """Render the geometry-and-lighting pool of every shape at ``size``.
+def render_pool(
+    views_per_shape: int,
+    size: int,
+    generator: torch.Generator,
+    views: Callable[[int, torch.Generator], Cameras] = training_cameras,
+) -> ShadingPool:
+    """Render the geometry-and-lighting pool of every shape at ``size``, from ``views``'
+    cameras (by default ``training_cameras``).
 
     Each chunk of POOL_CHUNK views gets its own mild per-axis stretch of the primitive
     (0.85-1.15), so the models see a family of cubes, not one cube.
     """
-    shading, coverage = {}, {}
+    shading, coverage, angles = {}, {}, {}
     for name, make in SHAPES.items():
         mesh = make()
-        s_parts, a_parts = [], []
+        s_parts, a_parts, angle_parts = [], [], []
         done = 0
         while done < views_per_shape:
             n = min(POOL_CHUNK, views_per_shape - done)
@@ -204,13 +219,15 @@ def render_pool(views_per_shape: int, size: int, generator: torch.Generator) -> 
             if name in ("sphere", "cube", "torus"):
                 # Their identity is their symmetry: keep x = y (a torus stays round).
                 stretch[1] = stretch[0]
-            s, a = _render_chunk(mesh, stretch, n, size, generator)
+            s, a, view = _render_chunk(mesh, stretch, n, size, generator, views)
             s_parts.append(s)
             a_parts.append(a)
+            angle_parts.append(view)
             done += n
         shading[name] = torch.cat(s_parts)
         coverage[name] = torch.cat(a_parts)
-    return ShadingPool(shading, coverage)
+        angles[name] = torch.cat(angle_parts)
+    return ShadingPool(shading, coverage, angles)
 
 
 def jittered(colour: Sequence[float], n: int, generator: torch.Generator) -> torch.Tensor:
@@ -225,18 +242,24 @@ def composite_batch(
     shapes: Sequence[str],
     colours: torch.Tensor,
     generator: torch.Generator,
+    picked: list[int] | None = None,
+    background: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """[B,s,s,3] images: a random pool view of each shape, in each colour [B,3], over a fresh
-    random background."""
+    """[B,s,s,3] images: a random pool view of each shape, in each colour [B,3], over
+    ``background`` ([B,s,s,3] or broadcastable; None: a fresh random background each); each
+    view's index in its shape's pool is appended to ``picked``."""
     size = next(iter(pool.shading.values())).shape[1]
     images_s, images_a = [], []
     for shape in shapes:
         k = int(torch.randint(len(pool.shading[shape]), (1,), generator=generator))
+        if picked is not None:
+            picked.append(k)
         images_s.append(pool.shading[shape][k])
         images_a.append(pool.coverage[shape][k])
     s = torch.stack(images_s).float()
     a = torch.stack(images_a).float()
-    background = _backgrounds(len(shapes), size, generator)
+    if background is None:
+        background = _backgrounds(len(shapes), size, generator)
     return colours[:, None, None, :] * s + background * (1.0 - a)
 
 

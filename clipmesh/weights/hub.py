@@ -9,8 +9,8 @@ downloaded: huggingface_hub, asked directly, would retry for a minute and print 
 warnings first. A download moves the process's progress mark (:mod:`clipmesh.liveness`) with
 every chunk that arrives.
 
-No torch: this is the transport that CLIP weights (``clip_models``) and the diffusion prior
-(``prior``) share.
+No torch: this is the transport that CLIP weights (``clip_models``), the diffusion prior
+(``prior``) and diffusion models (``diffusion_models``, whole folders of a repo) share.
 """
 
 from __future__ import annotations
@@ -40,6 +40,7 @@ __all__ = [
     "cached_hub_file",
     "download_hub_file",
     "fetch_hub_file",
+    "fetch_hub_folder",
     "hub_cache",
     "hub_endpoint",
     "offline_message",
@@ -257,3 +258,60 @@ def fetch_hub_file(
             reason = f"the Hugging Face Hub could not be reached: {error}"
     files = [(repo_id, candidates)]
     raise OfflineError(offline_message(what, files, cache_dir, reason, hint, repo_type))
+
+
+def fetch_hub_folder(
+    what: str,
+    repo_id: str,
+    patterns: Sequence[str],
+    *,
+    hint: str,
+    cache_dir: str | os.PathLike[str] | None = None,
+    offline: bool | None = None,
+) -> str:
+    """Local snapshot folder of the files of model repo ``repo_id`` that match ``patterns``
+    (huggingface_hub's glob patterns): from the cache when it holds them, else downloaded
+    where allowed. ``what``, ``hint`` and ``offline`` as for ``fetch_hub_file``; one
+    retry-free probe of the repo's ``model_index.json`` decides whether the Hub answers.
+    Raises ``OfflineError`` when the files are not cached and cannot be fetched."""
+    from huggingface_hub import snapshot_download
+    from huggingface_hub.errors import LocalEntryNotFoundError
+
+    cache = hub_cache(cache_dir)
+    try:
+        return snapshot_download(
+            repo_id, cache_dir=cache, allow_patterns=list(patterns), local_files_only=True
+        )
+    except LocalEntryNotFoundError:
+        pass
+    reason = offline_reason(offline)
+    if reason is None:
+        endpoint = hub_endpoint()
+        url = hf_hub_url(repo_id, "model_index.json", endpoint=endpoint)
+        try:
+            get_hf_file_metadata(url, timeout=PROBE_TIMEOUT_S, retry_on_errors=False)
+        except Exception as error:  # connection, DNS, timeout, 404, gated repo, ...
+            reason = f"the Hugging Face Hub could not be reached: {type(error).__name__}: {error}"
+        else:
+            _logger.info("Downloading %s from the Hugging Face Hub repo %s", what, repo_id)
+            return snapshot_download(
+                repo_id,
+                cache_dir=cache,
+                allow_patterns=list(patterns),
+                endpoint=endpoint,
+                library_name="clipmesh",
+                tqdm_class=MarkedBar,
+            )
+    include = " ".join(f"--include {pattern!r}" for pattern in patterns)
+    folder = repo_folder_name(repo_id=repo_id, repo_type="model")
+    lines = [
+        f"Cannot load {what}: its files are not in the local cache and cannot be downloaded "
+        f"({reason}).",
+        f"Fetch the files of the Hugging Face Hub repo {repo_id!r},",
+        f"    {hub_endpoint() or hf_constants.ENDPOINT}/{repo_id}",
+        f"into the Hugging Face cache {cache!r}: where there is internet, run",
+        f"    hf download {repo_id} {include} --cache-dir {cache}",
+        f"  (on another machine, then copy its folder {folder!r} into {cache!r} here).",
+        hint,
+    ]
+    raise OfflineError("\n".join(lines))

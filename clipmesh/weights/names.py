@@ -4,14 +4,22 @@ them.
 ``canonical_model_name`` is the one spelling of an open_clip model name (``ViT-B/32`` and
 ``ViT-B-32`` name one model). ``PUBLISHED_PRIORS`` names the diffusion priors fetched by name
 (``Config.prior_checkpoint = "paper"``): where each one lives on the Hugging Face Hub and the
-CLIP model it was trained for.
+CLIP model it was trained for. ``PUBLISHED_DIFFUSION_MODELS`` names the text-to-image models
+score distillation fetches by a short name (``Config.diffusion_model = "sd-1.5"``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["PUBLISHED_PRIORS", "HubFile", "PublishedPrior", "canonical_model_name"]
+__all__ = [
+    "PUBLISHED_DIFFUSION_MODELS",
+    "PUBLISHED_PRIORS",
+    "HubFile",
+    "PublishedDiffusionModel",
+    "PublishedPrior",
+    "canonical_model_name",
+]
 
 # open_clip's own names that hold a path or a repo: kept as they are.
 _PATH_PREFIXES = ("hf-hub:", "local-dir:")
@@ -57,5 +65,26 @@ PUBLISHED_PRIORS: dict[str, PublishedPrior] = {
         HubFile("NasirKhalid24/Dalle2-Diffusion-Prior", "larger-model.pth", repo_type="space"),
         clip_model="ViT-B-32",
         source="the reference implementation's prior (NasirKhalid24/CLIP-Mesh, configs/paper.yml)",
+    ),
+}
+
+
+@dataclass(frozen=True)
+class PublishedDiffusionModel:
+    """A text-to-image diffusion model fetched by name: its Hugging Face Hub repo (diffusers
+    layout) and its licence, which its users accept by fetching it."""
+
+    repo_id: str
+    licence: str
+
+
+#: Short name -> published diffusion model. Any other hub id of the Stable Diffusion family
+#: (diffusers layout), or a local folder, works too.
+PUBLISHED_DIFFUSION_MODELS: dict[str, PublishedDiffusionModel] = {
+    "sd-1.5": PublishedDiffusionModel(
+        "stable-diffusion-v1-5/stable-diffusion-v1-5", "CreativeML OpenRAIL-M"
+    ),
+    "sd-2.1-base": PublishedDiffusionModel(
+        "stabilityai/stable-diffusion-2-1-base", "CreativeML Open RAIL++-M"
     ),
 }

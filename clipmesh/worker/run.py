@@ -440,7 +440,9 @@ class Worker:
                 from ..optim.loop import (
                     NumericalError,
                     OutOfMemory,
+                    check_guidance,
                     generate,
+                    load_diffusion,
                     load_guidance,
                     load_prior,
                     pick_device,
@@ -458,6 +460,8 @@ class Worker:
                 return build(), None
             except OfflineError as error:
                 return None, self.fail("offline", str(error))
+            except ImportError as error:  # diffusers, for score distillation
+                return None, self.fail("setup", f"cannot load {what}: {error}")
             except (ValueError, FileNotFoundError) as error:
                 return None, self.fail("input", f"cannot load {what}: {error}")
             except Exception as error:
@@ -466,18 +470,32 @@ class Worker:
                     return None, self.fail("internal", f"{type(error).__name__}: {error}", trace)
                 return None, self.fail("memory", out_of_memory_message(pick_device(config.device)))
 
+        try:
+            check_guidance(scene, config)
+        except ValueError as error:
+            return self.fail("input", str(error))
         # The models are loaded before the run starts, so that each failure is said first.
-        guidance, failed = load("the CLIP model", lambda: load_guidance(config))
-        if failed is not None:
-            return failed
-        prior = None  # generate's prompt -> targets, where the config names a prior
-        if config.prior_weight > 0 and config.prior_checkpoint:
-            prior, failed = load("the diffusion prior", lambda: load_prior(config, guidance))
+        guidance = diffusion = prior = None  # prior: generate's prompt -> targets
+        if config.uses_clip:
+            guidance, failed = load("the CLIP model", lambda: load_guidance(config))
+            if failed is not None:
+                return failed
+            if config.prior_weight > 0 and config.prior_checkpoint:
+                prior, failed = load("the diffusion prior", lambda: load_prior(config, guidance))
+                if failed is not None:
+                    return failed
+        if config.uses_sds:
+            diffusion, failed = load("the diffusion model", lambda: load_diffusion(config))
             if failed is not None:
                 return failed
         try:
             result = generate(
-                scene, config, on_progress=self.on_progress, guidance=guidance, prior=prior
+                scene,
+                config,
+                on_progress=self.on_progress,
+                guidance=guidance,
+                prior=prior,
+                diffusion=diffusion,
             )
         except _Gone:
             raise

@@ -122,13 +122,21 @@ class CLIPMESH_PT_model(_Sidebar, bpy.types.Panel):
         layout.use_property_split = True
         settings = context.scene.clipmesh
         layout.enabled = session.active_session() is None
-        layout.prop(settings, "clip_model")
-        layout.prop(settings, "clip_tag")
-        layout.prop(settings, "use_prior")
-        column = layout.column()
+        layout.prop(settings, "guidance")
+        methods = settings.guidance.split("+")
+        clip = layout.column()
+        clip.enabled = "clip" in methods
+        clip.prop(settings, "clip_model")
+        clip.prop(settings, "clip_tag")
+        clip.prop(settings, "use_prior")
+        column = clip.column()
         column.enabled = settings.use_prior
         column.prop(settings, "prior_checkpoint")
         column.prop(settings, "prior_weight")
+        diffusion = layout.column()
+        diffusion.enabled = "sds" in methods
+        diffusion.prop(settings, "diffusion_model")
+        diffusion.prop(settings, "guidance_scale")
 
 
 class CLIPMESH_PT_objects(_Sidebar, bpy.types.Panel):

@@ -105,9 +105,22 @@ def worker_python() -> str:
 def tiny_model(worker_python, tmp_path_factory) -> str:
     """The open_clip name (``local-dir:...``) of a tiny random CLIP saved to disk, written by the
     worker's interpreter (this one may lack torch)."""
-    folder = tmp_path_factory.mktemp("tiny-clip")
+    return _written_by_worker(worker_python, "tiny_clip.py", tmp_path_factory.mktemp("tiny-clip"))
+
+
+@pytest.fixture(scope="session")
+def tiny_diffusion(worker_python, tmp_path_factory) -> str:
+    """The folder of a tiny random Stable-Diffusion-architecture model (tests/tiny_diffusion.py),
+    written by the worker's interpreter."""
+    folder = tmp_path_factory.mktemp("tiny-sd") / "model"
+    return _written_by_worker(worker_python, "tiny_diffusion.py", folder)
+
+
+def _written_by_worker(worker_python: str, script: str, folder) -> str:
+    """The last line a tests/ script prints once it has written a model into ``folder``, run
+    by the worker's interpreter (this one may lack torch)."""
     result = subprocess.run(
-        [worker_python, str(TESTS / "tiny_clip.py"), str(folder)],
+        [worker_python, str(TESTS / script), str(folder)],
         capture_output=True,
         text=True,
         timeout=300,

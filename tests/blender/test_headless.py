@@ -101,6 +101,49 @@ def test_headless_run_writes_the_blend_and_a_glb_blender_reads_back(
     assert pixels.reshape(-1, 4)[:, :3].std() > 1e-3  # a real texture, not a blank
 
 
+def _vertices(obj) -> np.ndarray:
+    co = np.empty(len(obj.data.vertices) * 3, np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3)
+
+
+@pytest.mark.slow
+def test_headless_mixed_scene_by_score_distillation(
+    bpy, extension, tiny_model, tiny_diffusion, worker_python, tmp_path
+):
+    """An optimized ball with a prompt of its own and a painted box, both by SDS (a tiny
+    random Stable-Diffusion-architecture model), on a frozen floor: the box and the floor keep
+    their meshes exactly, the box gets painted maps."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=16, ring_count=8, location=(0, 0, 0.5))
+    bpy.context.view_layer.objects.active.name = "Ball"
+    bpy.data.objects["Ball"].clipmesh.prompt = "a red apple"
+    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(1.5, 0, 0))
+    bpy.context.view_layer.objects.active.name = "Box"
+    bpy.ops.mesh.primitive_plane_add(size=6.0, location=(0, 0, -1))
+    bpy.context.view_layer.objects.active.name = "Floor"
+    scene = tmp_path / "mixed.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(scene))
+    before = {name: _vertices(bpy.data.objects[name]) for name in ("Box", "Floor")}
+    out = tmp_path / "out" / "mixed.blend"
+    result = _generate(
+        scene, tiny_model, worker_python, tmp_path,
+        "--objects", "Ball", "--paint", "Box", "--frozen", "Floor", "--out", str(out),
+        "--guidance", "sds", "--diffusion", tiny_diffusion,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stdout + result.stderr
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    for name, vertices in before.items():
+        assert np.array_equal(_vertices(bpy.data.objects[name]), vertices), name
+    assert bpy.data.objects["Floor"].clipmesh.original_mesh is None
+    box = bpy.data.objects["Box"]
+    nodes = box.data.materials[0].node_tree.nodes
+    images = [n.image for n in nodes if n.type == "TEX_IMAGE"]
+    assert images and all(image.packed_file is not None for image in images)
+    ball = bpy.data.objects["Ball"]
+    assert ball.clipmesh.original_mesh is not None and ball.data != ball.clipmesh.original_mesh
+
+
 @pytest.mark.slow
 def test_headless_run_guided_by_a_reference_image_alone_finishes(
     bpy, scene_file, tiny_model, worker_python, tmp_path
@@ -181,6 +224,23 @@ def test_the_options_land_on_the_scene_settings(bpy, extension, script):
     assert tuple(settings.camera_distance) == (2.5, 4.0)
     assert tuple(settings.camera_fov) == (20.0, 45.0)
     assert (settings.clip_model, settings.clip_tag) == ("ViT-B-32", "openai")
+
+
+def test_the_guidance_method_options_land_on_the_scene_settings(bpy, extension, script, tmp_path):
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    settings = bpy.context.scene.clipmesh
+    argv = ["generate.py", "--prompt", "a red cube", "--out", "x.blend"]
+    script.configure(settings, script.parse_args(argv, config.PRESETS), config)
+    assert (settings.guidance, settings.diffusion_model) == ("clip", "sd-1.5")
+    (tmp_path / "sd").mkdir()
+    argv += ["--guidance", "sds", "--diffusion", str(tmp_path / "sd"), "--guidance-scale", "30"]
+    script.configure(settings, script.parse_args(argv, config.PRESETS), config)
+    assert (settings.guidance, settings.guidance_scale) == ("sds", 30.0)
+    assert settings.diffusion_model == str((tmp_path / "sd").resolve())
+    argv[-3] = "org/model"  # a hub id stays as it is
+    script.configure(settings, script.parse_args(argv, config.PRESETS), config)
+    assert settings.diffusion_model == "org/model"
 
 
 @pytest.mark.parametrize(

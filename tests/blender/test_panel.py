@@ -119,6 +119,30 @@ def test_the_paper_preset_switches_the_published_prior_on(settings, extension):
     assert config.preset(name, **overrides).prior_weight == 0.0
 
 
+def _built(scene_objects, config, settings):
+    """The engine Config the panel's settings start."""
+    name, overrides = scene_objects.config_overrides(settings)
+    return config.preset(name, **overrides)
+
+
+def test_the_guidance_section_chooses_the_method_model_and_scale(settings, extension):
+    scene_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_objects")
+    config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
+    settings.preset = "standard"
+    built = _built(scene_objects, config, settings)
+    assert (built.guidance, built.diffusion_model, built.guidance_scale) == ("clip", "sd-1.5", 100)
+    settings.guidance, settings.guidance_scale = "clip+sds", 7.5
+    settings.diffusion_model = "  stabilityai/stable-diffusion-2-1-base "
+    built = _built(scene_objects, config, settings)
+    assert built.uses_clip and built.uses_sds and built.guidance_scale == 7.5
+    assert built.diffusion_model == "stabilityai/stable-diffusion-2-1-base"
+    settings.guidance, settings.diffusion_model = "sds", "/models/sd"
+    built = _built(scene_objects, config, settings)
+    assert not built.uses_clip and built.diffusion_model == "/models/sd"
+    settings.preset = "draft"  # a preset sets the method back to its own
+    assert settings.guidance == "clip" and settings.guidance_scale == 100
+
+
 def test_start_config_carries_the_camera_framing(settings, extension):
     scene_objects = importlib.import_module(EXT_NAME + ".clipmesh_addon.scene_objects")
     config = importlib.import_module(EXT_NAME + ".clipmesh.optim.config")
