@@ -160,18 +160,13 @@ def test_generate_writes_a_textured_result_and_resumes(tmp_path):
 
 def test_generate_paints_a_mesh_and_keeps_its_geometry(tmp_path):
     """--paint: the maps are made, the mesh's vertices, faces and UVs come back as written."""
-    from safetensors.torch import save_file
     from small_runs import small_run_flags
-    from tiny_clip import TINY_MODEL_NAME, make_tiny_clip
 
     from clipmesh.__main__ import main
     from clipmesh.geometry import uv_sphere
     from clipmesh.io import read_obj
     from clipmesh.io.obj import write_obj
 
-    model, _ = make_tiny_clip(seed=0)
-    weights = tmp_path / "tiny.safetensors"
-    save_file({k: v.contiguous() for k, v in model.state_dict().items()}, str(weights))
     mesh = uv_sphere(12, 8)
     write_obj(
         tmp_path / "ball.obj", mesh.vertices, mesh.faces, uvs=mesh.uvs, uv_faces=mesh.uv_faces
@@ -179,7 +174,7 @@ def test_generate_paints_a_mesh_and_keeps_its_geometry(tmp_path):
     out = tmp_path / "run"
     args = [
         "generate", "--prompt", "a red ball", "--paint", str(tmp_path / "ball.obj"),
-        "--out", str(out), "--clip", f"{TINY_MODEL_NAME}:{weights}", *small_run_flags(),
+        "--out", str(out), "--clip", _tiny_clip_flag(tmp_path), *small_run_flags(),
     ]  # fmt: skip
     assert main(args) == 0
     given, painted = read_obj(tmp_path / "ball.obj"), read_obj(out / "ball.obj")

@@ -3,7 +3,8 @@
 ``write_tiny_diffusion(folder, seed)`` (``python tests/tiny_diffusion.py FOLDER``) saves a
 diffusers-layout folder: a 2-level ``UNet2DConditionModel`` with cross-attention, a 2-level
 ``AutoencoderKL`` (16^2 images to 4 x 8^2 latents), a 1-layer ``CLIPTextModel`` with a
-``CLIPTokenizer`` over a character vocabulary, and Stable Diffusion's own ``DDPMScheduler``
+``CLIPTokenizer`` over a character vocabulary (the offline diffusion training's own
+``character_text_encoder``), and Stable Diffusion's own ``DDPMScheduler``
 schedule (scaled linear betas, 0.00085 to 0.012, 1000 steps). Loaded by
 ``clipmesh.guidance.diffusion.load_diffusion_model`` exactly as a real checkpoint's folder is;
 a forward and backward takes milliseconds.
@@ -11,8 +12,6 @@ a forward and backward takes milliseconds.
 
 from __future__ import annotations
 
-import json
-import string
 from pathlib import Path
 
 import torch
@@ -25,7 +24,8 @@ def write_tiny_diffusion(folder: Path, seed: int = 0, latent: bool = True) -> Pa
     """The tiny model's folder (created); ``latent`` False leaves the VAE out (a model that
     denoises 3-channel pixels)."""
     from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
-    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
+    from clipmesh.training.offline_diffusion import character_text_encoder
 
     folder = Path(folder)
     torch.manual_seed(seed)
@@ -57,31 +57,8 @@ def write_tiny_diffusion(folder: Path, seed: int = 0, latent: bool = True) -> Pa
             sample_size=RESOLUTION,
         )
         vae.save_pretrained(folder / "vae")
-    tokens = folder / "tokenizer"
-    tokens.mkdir(parents=True, exist_ok=True)
-    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
-    for char in string.ascii_lowercase + ",.- ":
-        vocab.setdefault(char, len(vocab))
-        vocab.setdefault(char + "</w>", len(vocab))
-    (tokens / "vocab.json").write_text(json.dumps(vocab))
-    (tokens / "merges.txt").write_text("#version: 0.2\n")
-    tokenizer = CLIPTokenizer(
-        str(tokens / "vocab.json"), str(tokens / "merges.txt"), model_max_length=TEXT_LENGTH
-    )
-    tokenizer.save_pretrained(tokens)
-    text = CLIPTextModel(
-        CLIPTextConfig(
-            vocab_size=len(vocab),
-            hidden_size=16,
-            intermediate_size=32,
-            num_hidden_layers=1,
-            num_attention_heads=2,
-            max_position_embeddings=TEXT_LENGTH,
-            bos_token_id=0,
-            eos_token_id=1,
-            pad_token_id=1,
-        )
-    )
+    tokenizer, text = character_text_encoder(folder / "tokenizer", TEXT_LENGTH, 16, 1, 2)
+    tokenizer.save_pretrained(folder / "tokenizer")
     text.save_pretrained(folder / "text_encoder")
     DDPMScheduler(
         num_train_timesteps=1000,

@@ -49,7 +49,15 @@ from .offline_renders import (
     render_pool,
 )
 
-__all__ = ["RESOLUTION", "DiffusionTraining", "build_model", "sample", "save", "train"]
+__all__ = [
+    "RESOLUTION",
+    "DiffusionTraining",
+    "build_model",
+    "character_text_encoder",
+    "sample",
+    "save",
+    "train",
+]
 
 _logger = logging.getLogger(__name__)
 
@@ -84,9 +92,13 @@ class DiffusionTraining:
     log_every: int = 100
 
 
-def _tokenizer_files(folder: Path) -> None:
-    """A character vocabulary (CLIP's byte-level BPE with no merges: every character a token,
-    word ends marked), enough for every caption of the vocabulary and its view suffixes."""
+def character_text_encoder(folder: Path, length: int, width: int, layers: int, heads: int) -> tuple:
+    """(tokenizer, text encoder), fresh: a character vocabulary (CLIP's byte-level BPE with no
+    merges: every character a token, word ends marked, enough for every caption of the
+    vocabulary and its view suffixes) padded to ``length``, its files written into
+    ``folder``, and a ``CLIPTextModel`` of ``layers`` layers of ``width`` over it."""
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+
     vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
     for char in string.ascii_lowercase + string.digits + ",.-":
         vocab[char] = len(vocab)
@@ -94,34 +106,32 @@ def _tokenizer_files(folder: Path) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     (folder / "vocab.json").write_text(json.dumps(vocab))
     (folder / "merges.txt").write_text("#version: 0.2\n")
+    tokenizer = CLIPTokenizer(
+        str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=length
+    )
+    text = CLIPTextModel(
+        CLIPTextConfig(
+            vocab_size=len(vocab),
+            hidden_size=width,
+            intermediate_size=2 * width,
+            num_hidden_layers=layers,
+            num_attention_heads=heads,
+            max_position_embeddings=length,
+            bos_token_id=0,
+            eos_token_id=1,
+            pad_token_id=1,
+        )
+    )
+    return tokenizer, text
 
 
 def build_model(seed: int, folder: Path):
     """(unet, text encoder, tokenizer, scheduler), fresh from ``seed``; the tokenizer's files
     are written into ``folder``/tokenizer."""
     from diffusers import DDPMScheduler, UNet2DConditionModel
-    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
 
     torch.manual_seed(seed)
-    _tokenizer_files(folder / "tokenizer")
-    tokenizer = CLIPTokenizer(
-        str(folder / "tokenizer" / "vocab.json"),
-        str(folder / "tokenizer" / "merges.txt"),
-        model_max_length=TEXT_LENGTH,
-    )
-    text = CLIPTextModel(
-        CLIPTextConfig(
-            vocab_size=len(tokenizer.get_vocab()),
-            hidden_size=64,
-            intermediate_size=128,
-            num_hidden_layers=2,
-            num_attention_heads=4,
-            max_position_embeddings=TEXT_LENGTH,
-            bos_token_id=0,
-            eos_token_id=1,
-            pad_token_id=1,
-        )
-    )
+    tokenizer, text = character_text_encoder(folder / "tokenizer", TEXT_LENGTH, 64, 2, 4)
     unet = UNet2DConditionModel(
         sample_size=RESOLUTION,
         in_channels=3,
